@@ -1,0 +1,330 @@
+"""Soft Actor-Critic as pure functions over explicit state (Haarnoja et al. 2018, auto temperature).
+
+Used by the low-level skill pre-training (Algorithm 1: "standard SAC update" with goal inputs as
+part of the observation), the flat SAC baseline, and, through the pure pieces (``critic_target``,
+``polyak_update``, the loss helpers, ``sample_tanh_gaussian``), the HSD-3 high level, whose
+factorized action space needs its own losses.
+
+Conventions:
+- ``terminal = 1`` means the episode really ended (fall, hard reset): do NOT bootstrap. Goals that
+  end by horizon or by being reached are not terminal; the critic bootstraps across goal switches
+  (spec 1.6).
+- Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = the published
+  code's polyak 0.995).
+- Defaults follow the appendix's Table 3 (all learning rates 1e-3, initial alpha 0.1, hidden 1024,
+  4 layers). The published configs use 1e-4 (spec 1.8); pass it explicitly to match them.
+  The discount default 0.99 suits the high level and baselines; pre-training uses 1 - 1/72.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import linen as nn
+from flax import struct
+
+from hsdjax import replay
+from hsdjax.nets import (
+    TanhGaussianPolicy,
+    TwinQ,
+    check_matmul_dtype,
+    deterministic_action,
+    sample_tanh_gaussian,
+)
+
+Array = jax.Array
+PyTree = Any
+
+BATCH_KEYS = ("obs", "action", "reward", "next_obs", "terminal")
+
+
+def _static(default: Any) -> Any:
+    return struct.field(pytree_node=False, default=default)
+
+
+@struct.dataclass
+class SACConfig:
+    """SAC hyper-parameters (static: they shape the networks and are closed over by jit)."""
+
+    discount: float = _static(0.99)
+    tau: float = _static(0.005)
+    actor_lr: float = _static(1e-3)
+    critic_lr: float = _static(1e-3)
+    alpha_lr: float = _static(1e-3)
+    init_alpha: float = _static(0.1)
+    target_entropy: float | None = _static(None)  # None -> -action_dim
+    hidden: int = _static(1024)
+    depth: int = _static(4)
+    matmul_dtype: Any = _static(None)  # None/float32, or jnp.bfloat16 for bf16 matmuls
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.discount <= 1.0:
+            raise ValueError(f"discount must be in [0, 1], got {self.discount}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {value}")
+        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
+            raise ValueError(f"target_entropy must be finite or None, got {self.target_entropy}")
+        for name in ("hidden", "depth"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        check_matmul_dtype(self.matmul_dtype)
+
+
+@struct.dataclass
+class SACState:
+    """Everything that changes during training (a pytree: scan/jit/checkpoint friendly)."""
+
+    actor_params: PyTree
+    critic_params: PyTree
+    target_critic_params: PyTree
+    log_alpha: Array
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    step: Array
+
+
+# ------------------------------------------------------------------------------------------------
+# Pure pieces (shared with the HSD-3 high level and the baselines)
+
+
+def critic_target(
+    reward: Array,
+    terminal: Array,
+    next_q: Array,
+    next_log_prob: Array,
+    alpha: Array | float,
+    discount: float,
+) -> Array:
+    """Soft TD target r + discount (1 - terminal) (min_j Q_targ_j(s', a') - alpha log pi(a'|s')).
+
+    ``next_q`` has shape (num_critics, B); the result is gradient-stopped, shape (B,).
+    """
+    not_done = 1.0 - terminal.astype(jnp.float32)
+    soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+    return jax.lax.stop_gradient(reward + discount * not_done * soft_value)
+
+
+def critic_loss(q: Array, target: Array) -> Array:
+    """Sum over critics of the mean squared TD error; q (num_critics, B), target (B,)."""
+    return jnp.sum(jnp.mean(jnp.square(q - target), axis=-1))
+
+
+def actor_loss(alpha: Array | float, log_prob: Array, q: Array) -> Array:
+    """mean(alpha log pi(a|s) - min_j Q_j(s, a)) with a reparameterized; alpha is a constant."""
+    return jnp.mean(jax.lax.stop_gradient(alpha) * log_prob - jnp.min(q, axis=0))
+
+
+def alpha_loss(log_alpha: Array, log_prob: Array, target_entropy: float) -> Array:
+    """-log_alpha * mean(log pi + target_entropy): raises alpha when entropy is below target."""
+    return -log_alpha * jnp.mean(jax.lax.stop_gradient(log_prob) + target_entropy)
+
+
+def polyak_update(target: PyTree, online: PyTree, tau: float) -> PyTree:
+    """target <- (1 - tau) target + tau online, leaf by leaf."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+def _batch_fields(batch: Any) -> tuple[Array, ...]:
+    """(obs, action, reward, next_obs, terminal) from a dict or an attribute-style dataclass."""
+    get = batch.__getitem__ if isinstance(batch, Mapping) else lambda k: getattr(batch, k)
+    try:
+        obs, action, reward, next_obs, terminal = (get(k) for k in BATCH_KEYS)
+    except (KeyError, AttributeError) as e:
+        raise ValueError(f"batch needs fields {BATCH_KEYS}; missing {e}") from None
+    b = obs.shape[0]
+    for name, x in (("reward", reward), ("terminal", terminal)):
+        if x.shape != (b,):
+            raise ValueError(f"batch {name} must have shape ({b},), got {x.shape}")
+    return obs, action, reward.astype(jnp.float32), next_obs, terminal
+
+
+# ------------------------------------------------------------------------------------------------
+# The agent
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SAC:
+    """SAC networks, optimizers and update functions; all state lives in ``SACState``.
+
+    ``actor.apply(params, obs) -> (mean, log_std)`` and ``critic.apply(params, obs, action) ->
+    (num_critics, B)`` are the only interfaces assumed, so other networks can be plugged in.
+    """
+
+    config: SACConfig
+    obs_dim: int
+    action_dim: int
+    target_entropy: float
+    actor: nn.Module
+    critic: nn.Module
+    actor_optimizer: optax.GradientTransformation
+    critic_optimizer: optax.GradientTransformation
+    alpha_optimizer: optax.GradientTransformation
+
+    def init(self, key: Array) -> SACState:
+        """Fresh parameters; the target critic starts as a copy of the online critic."""
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, self.obs_dim), jnp.float32)
+        action = jnp.zeros((1, self.action_dim), jnp.float32)
+        actor_params = self.actor.init(k_actor, obs)
+        critic_params = self.critic.init(k_critic, obs, action)
+        log_alpha = jnp.asarray(math.log(self.config.init_alpha), jnp.float32)
+        return SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=jax.tree.map(jnp.array, critic_params),
+            log_alpha=log_alpha,
+            actor_opt_state=self.actor_optimizer.init(actor_params),
+            critic_opt_state=self.critic_optimizer.init(critic_params),
+            alpha_opt_state=self.alpha_optimizer.init(log_alpha),
+            step=jnp.zeros((), jnp.int32),
+        )
+
+    def act(
+        self, actor_params: PyTree, obs: Array, key: Array, deterministic: bool | Array = False
+    ) -> Array:
+        """Action in [-1, 1]: a tanh-Gaussian sample, or tanh(mean) when ``deterministic``."""
+        mean, log_std = self.actor.apply(actor_params, obs)
+        sampled, _ = sample_tanh_gaussian(key, mean, log_std)
+        return jnp.where(deterministic, deterministic_action(mean), sampled)
+
+    def td_target(self, state: SACState, batch: Any, key: Array) -> Array:
+        """Critic target for ``batch`` with a' ~ pi(s') drawn with ``key`` and the target critic."""
+        _, _, reward, next_obs, terminal = _batch_fields(batch)
+        mean, log_std = self.actor.apply(state.actor_params, next_obs)
+        next_action, next_log_prob = sample_tanh_gaussian(key, mean, log_std)
+        next_q = self.critic.apply(state.target_critic_params, next_obs, next_action)
+        alpha = jnp.exp(state.log_alpha)
+        return critic_target(reward, terminal, next_q, next_log_prob, alpha, self.config.discount)
+
+    def update(self, state: SACState, batch: Any, key: Array) -> tuple[SACState, dict[str, Array]]:
+        """One gradient step: critic, then actor (against the new critic), then alpha, then Polyak.
+
+        ``key`` is split into (a' sampling for the target, a sampling for the actor loss).
+        """
+        obs, action, _, _, _ = _batch_fields(batch)
+        k_target, k_actor = jax.random.split(key)
+        alpha = jnp.exp(state.log_alpha)
+        target = self.td_target(state, batch, k_target)
+
+        def critic_objective(params: PyTree) -> tuple[Array, Array]:
+            q = self.critic.apply(params, obs, action)
+            return critic_loss(q, target), q
+
+        (c_loss, q), c_grads = jax.value_and_grad(critic_objective, has_aux=True)(
+            state.critic_params
+        )
+        c_updates, critic_opt_state = self.critic_optimizer.update(
+            c_grads, state.critic_opt_state, state.critic_params
+        )
+        critic_params = optax.apply_updates(state.critic_params, c_updates)
+
+        def actor_objective(params: PyTree) -> tuple[Array, Array]:
+            mean, log_std = self.actor.apply(params, obs)
+            pi_action, log_prob = sample_tanh_gaussian(k_actor, mean, log_std)
+            q_pi = self.critic.apply(critic_params, obs, pi_action)
+            return actor_loss(alpha, log_prob, q_pi), log_prob
+
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_objective, has_aux=True)(
+            state.actor_params
+        )
+        a_updates, actor_opt_state = self.actor_optimizer.update(
+            a_grads, state.actor_opt_state, state.actor_params
+        )
+        actor_params = optax.apply_updates(state.actor_params, a_updates)
+
+        t_grad = jax.grad(alpha_loss)(state.log_alpha, log_prob, self.target_entropy)
+        t_updates, alpha_opt_state = self.alpha_optimizer.update(
+            t_grad, state.alpha_opt_state, state.log_alpha
+        )
+        log_alpha = optax.apply_updates(state.log_alpha, t_updates)
+
+        new_state = SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=polyak_update(
+                state.target_critic_params, critic_params, self.config.tau
+            ),
+            log_alpha=log_alpha,
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            step=state.step + 1,
+        )
+        metrics = {
+            "critic_loss": c_loss,
+            "actor_loss": a_loss,
+            "alpha": alpha,
+            "entropy": -jnp.mean(log_prob),
+            "q_mean": jnp.mean(q),
+        }
+        return new_state, metrics
+
+    def multi_update(
+        self,
+        state: SACState,
+        replay_state: replay.ReplayState,
+        key: Array,
+        num_updates: int,
+        batch_size: int,
+    ) -> tuple[SACState, dict[str, Array]]:
+        """``num_updates`` steps in one ``lax.scan``, each on a fresh uniform replay sample.
+
+        Returns the metrics averaged over the steps. ``num_updates`` and ``batch_size`` are static
+        (jit with ``static_argnames=("num_updates", "batch_size")``).
+        """
+        if isinstance(num_updates, bool) or not isinstance(num_updates, int) or num_updates < 1:
+            raise ValueError(f"num_updates must be a positive int, got {num_updates!r}")
+
+        def step(carry: SACState, k: Array) -> tuple[SACState, dict[str, Array]]:
+            k_sample, k_update = jax.random.split(k)
+            batch = replay.sample(replay_state, k_sample, batch_size)
+            return self.update(carry, batch, k_update)
+
+        state, metrics = jax.lax.scan(step, state, jax.random.split(key, num_updates))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+
+def make_sac(
+    obs_dim: int,
+    action_dim: int,
+    config: SACConfig | None = None,
+    actor: nn.Module | None = None,
+    critic: nn.Module | None = None,
+) -> SAC:
+    """Build SAC; default networks are TanhGaussianPolicy / TwinQ shaped by ``config``."""
+    config = SACConfig() if config is None else config
+    for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value!r}")
+    if actor is None:
+        actor = TanhGaussianPolicy(
+            action_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
+        )
+    if critic is None:
+        critic = TwinQ(config.hidden, config.depth, matmul_dtype=config.matmul_dtype)
+    target_entropy = (
+        -float(action_dim) if config.target_entropy is None else float(config.target_entropy)
+    )
+    return SAC(
+        config=config,
+        obs_dim=obs_dim,
+        action_dim=action_dim,
+        target_entropy=target_entropy,
+        actor=actor,
+        critic=critic,
+        actor_optimizer=optax.adam(config.actor_lr),
+        critic_optimizer=optax.adam(config.critic_lr),
+        alpha_optimizer=optax.adam(config.alpha_lr),
+    )
