@@ -1,8 +1,8 @@
 """Environments: `make(robot, task, **overrides)` builds one; `ROBOTS` and `TASKS` list them.
 
-    env = hsdjax.envs.make("walker", "pretrain", horizon=50)
-    state = jax.jit(env.reset)(key)
-    state = jax.jit(env.step)(state, action)
+env = hsdjax.envs.make("walker", "pretrain", horizon=50)
+state = jax.jit(env.reset)(key)
+state = jax.jit(env.step)(state, action)
 """
 
 from __future__ import annotations

@@ -54,6 +54,7 @@ class State:
     reset: jax.Array
     task: Any
     init_data: mjx.Data
+    init_used: jax.Array  # bool: a reset consumed init_data since it was last refreshed
     steps: jax.Array  # control steps since the simulation was last reset
     key: jax.Array
     info: dict[str, jax.Array]
@@ -131,18 +132,21 @@ class RobotEnv:
 
 
 def refresh_initial_states(env: RobotEnv, states: State, key: jax.Array, count: int) -> State:
-    """Gives up to `count` environments of a batch that just reset a new cached initial state.
+    """Gives up to `count` environments of a batch a new cached initial state.
 
-    `states` is batched (leading axis N). An environment that reset at the last step consumed its
-    cached `init_data`; this simulates `count` fresh resets (appendix A's noise plus the zero
-    control step) and writes them into the first `count` such environments, at a cost of
-    count / N environment steps. Environments beyond `count` keep their cache, so their next reset
-    repeats an initial state they already used. Pick `count` above the expected number of resets
-    per step (`count = N` makes every reset fresh).
+    `states` is batched (leading axis N). An environment whose reset consumed its cached
+    `init_data` (`init_used`) would otherwise start its next episode from the same state again.
+    This simulates `count` fresh resets (appendix A's noise plus the zero-control step) and writes
+    them into the first `count` such environments, at the cost of one vectorized physics step of
+    `count` environments. Call it every k steps with `count` above the number of resets expected
+    in k steps (on a GPU a call costs about the latency of one step, whatever `count`, so a period
+    k of 8 or more keeps it cheap). `count = N` after every step makes every reset fresh.
     """
     n = states.reset.shape[0]
     count = min(count, n)
-    (idx,) = jnp.nonzero(states.reset > 0, size=count, fill_value=n)  # n: out of range, dropped
+    (idx,) = jnp.nonzero(states.init_used, size=count, fill_value=n)  # n: out of range, dropped
     fresh = jax.vmap(env.initial_data)(jax.random.split(key, count))
     init = jax.tree.map(lambda a, f: a.at[idx].set(f, mode="drop"), states.init_data, fresh)
-    return states.replace(init_data=init)
+    return states.replace(
+        init_data=init, init_used=states.init_used.at[idx].set(False, mode="drop")
+    )

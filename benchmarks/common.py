@@ -1,0 +1,63 @@
+"""Shared helpers for the benchmark scripts: device facts, timing, JSON output."""
+
+from __future__ import annotations
+
+import json
+import platform
+import statistics
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def device_facts() -> dict:
+    dev = jax.devices()[0]
+    facts = {
+        "platform": dev.platform,
+        "device_kind": dev.device_kind,
+        "device_count": jax.device_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+    }
+    import flax
+    import mujoco
+
+    facts["mujoco"] = mujoco.__version__
+    facts["flax"] = flax.__version__
+    if dev.platform == "gpu":
+        try:
+            out = subprocess.run(
+                ["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
+                 "--format=csv,noheader"],
+                capture_output=True, text=True, timeout=10,
+            )  # fmt: skip
+            facts["nvidia_smi"] = out.stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return facts
+
+
+def time_compiled(fn, args, repeats: int = 3) -> tuple[float, float, object]:
+    """(compile seconds, median run seconds, last output) of a jitted fn(*args)."""
+    t0 = time.perf_counter()
+    compiled = fn.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(*args))  # warm-up run
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        runs.append(time.perf_counter() - t0)
+    return compile_s, statistics.median(runs), out
+
+
+def write_json(name: str, payload: dict, out_dir: Path | None = None) -> Path:
+    out_dir = RESULTS if out_dir is None else Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}.json"
+    path.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
+    return path
