@@ -1,0 +1,155 @@
+"""The `hsdjax` command line.
+
+    hsdjax rollout --robot walker --envs 64 --steps 200      # random actions, prints steps/s
+    hsdjax pretrain --robot walker --preset paper --out runs/walker [--resume]
+    hsdjax pretrain --robot walker --preset smoke --batch-size 64 --env ctrl_cost=0.001
+    hsdjax plot runs/walker                                  # learning curves to PNG
+
+Every field of the pre-training configuration is an option (`--batch-size`, `--num-envs`, ...);
+environment hyper-parameters go through `--env NAME=VALUE`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import json
+import sys
+import time
+
+
+def _parse_value(text: str):
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _config_options(parser: argparse.ArgumentParser) -> list[str]:
+    from hsdjax.train.pretrain import SkillPretrainConfig
+
+    names = []
+    for f in dataclasses.fields(SkillPretrainConfig):
+        if f.name in ("robot", "preset", "env_overrides"):
+            continue
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=f.name,
+            type=_parse_value,
+            default=None,
+            help=f"override {f.name} (preset value by default)",
+        )
+        names.append(f.name)
+    return names
+
+
+def cmd_pretrain(args, field_names) -> int:
+    from hsdjax.train.pretrain import preset, pretrain
+
+    overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
+    env_overrides = {}
+    for item in args.env or []:
+        if "=" not in item:
+            raise SystemExit(f"--env expects NAME=VALUE, got {item!r}")
+        name, value = item.split("=", 1)
+        env_overrides[name] = _parse_value(value)
+    if env_overrides:
+        base = dict(preset(args.robot, args.preset).env_overrides)
+        overrides["env_overrides"] = tuple(sorted({**base, **env_overrides}.items()))
+    try:
+        config = preset(args.robot, args.preset, **overrides)
+    except ValueError as e:
+        raise SystemExit(f"hsdjax pretrain: {e}") from None
+    print(f"pre-training {config.robot} ({config.preset}): {config.total_samples:,} samples, "
+          f"{config.iterations * config.updates_per_iter:,} updates of batch {config.batch_size}, "
+          f"{config.num_envs} environments", flush=True)  # fmt: skip
+    result = pretrain(config, out_dir=args.out, resume=args.resume)
+    if result.evaluation is not None:
+        success = result.evaluation["success"]
+        print(f"done in {result.wall_clock_s:.0f} s: mean success {float(success.mean()):.2f} "
+              f"over 31 goal spaces; outputs in {args.out}")  # fmt: skip
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from hsdjax.train.plots import plot_run
+
+    print(plot_run(args.run, args.out))
+    return 0
+
+
+def cmd_rollout(args) -> int:
+    import jax
+
+    from hsdjax import envs
+
+    env = envs.make(args.robot, "pretrain")
+    n, nu = args.envs, env.spec.action_size
+
+    @jax.jit
+    def run(states, key):
+        def body(carry, k):
+            s = jax.vmap(env.step)(carry, jax.random.uniform(k, (n, nu), minval=-1, maxval=1))
+            return s, (s.reward.mean(), s.done.sum(), s.terminal.sum())
+
+        return jax.lax.scan(body, states, jax.random.split(key, args.steps))
+
+    t0 = time.perf_counter()
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(args.seed), n))
+    compiled = run.lower(states, jax.random.PRNGKey(1)).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    states, (reward, goals, falls) = jax.block_until_ready(compiled(states, jax.random.PRNGKey(1)))
+    run_s = time.perf_counter() - t0
+    summary = {
+        "robot": args.robot,
+        "envs": n,
+        "steps": args.steps,
+        "device": jax.devices()[0].device_kind,
+        "compile_s": round(compile_s, 1),
+        "control_steps_per_s": round(n * args.steps / run_s),
+        "mean_reward_per_step": float(reward.mean()),
+        "goals_ended": int(goals.sum()),
+        "falls": int(falls.sum()),
+    }
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("pretrain", help="unsupervised skill pre-training (Algorithm 1)")
+    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
+    p.add_argument("--preset", default="smoke",
+                   choices=["paper", "paper_parallel", "fast", "smoke"])  # fmt: skip
+    p.add_argument("--out", required=True, help="run directory (metrics, checkpoints, skill)")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    p.add_argument("--env", action="append", metavar="NAME=VALUE",
+                   help="environment override, e.g. ctrl_cost=0.001 (repeatable)")  # fmt: skip
+    fields = _config_options(p)
+
+    p_plot = sub.add_parser("plot", help="draw a run's learning curves to PNG")
+    p_plot.add_argument("run", help="run directory with metrics.jsonl")
+    p_plot.add_argument("--out", default=None, help="PNG path (default RUN/curves.png)")
+
+    p_roll = sub.add_parser("rollout", help="random-action rollout of the pre-training env")
+    p_roll.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
+    p_roll.add_argument("--envs", type=int, default=64)
+    p_roll.add_argument("--steps", type=int, default=200)
+    p_roll.add_argument("--seed", type=int, default=0)
+
+    args = parser.parse_args(argv)
+    if args.command == "pretrain":
+        return cmd_pretrain(args, fields)
+    if args.command == "plot":
+        return cmd_plot(args)
+    return cmd_rollout(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,614 @@
+"""Unsupervised skill pre-training, Algorithm 1, as one compiled function per chunk of iterations.
+
+One iteration collects `steps_per_iter` vectorized steps of `num_envs` pre-training environments
+(random actions during warm-up, then the skill policy's samples), adds them to the on-device
+replay buffer and runs `updates_per_iter` SAC updates, all inside `lax.scan`. `make_pretrain`
+returns the pure pieces (PureJaxRL style); `pretrain` is the Python driver around compiled chunks
+that logs, evaluates and checkpoints.
+
+Progress is measured as in appendix F.4: a controllability estimate (a Q-function trained on the
+0/1 "goal reached" reward, queried with replay states and random goals, per goal space) and a
+deterministic evaluation giving success rate and final distance per goal space.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from hsdjax import envs as envs_lib
+from hsdjax import goal_spaces as gs
+from hsdjax import replay
+from hsdjax.agents import sac as sac_lib
+from hsdjax.nets import SkipQ
+
+Array = jax.Array
+
+# Evaluation episodes use these seeds in every evaluation of every run, so numbers compare.
+EVAL_SEED = 20211206
+
+
+@dataclasses.dataclass(frozen=True)
+class SkillPretrainConfig:
+    """Everything that defines a pre-training run. `PRESETS` holds the named ones.
+
+    Schedule: an iteration is `steps_per_iter` steps of `num_envs` environments followed by
+    `updates_per_iter` gradient steps on batches of `batch_size`; `iterations` of them make the
+    run. Table 3 counts "environment steps per iteration" over all environments, i.e.
+    num_envs * steps_per_iter here.
+    """
+
+    robot: str = "walker"
+    preset: str = "custom"
+    num_envs: int = 20
+    steps_per_iter: int = 50
+    updates_per_iter: int = 50
+    batch_size: int = 256
+    iterations: int = 10_000
+    warmup_samples: int = 10_000
+    buffer_size: int = 3_000_000
+    storage_dtype: str = "float32"
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    alpha_lr: float = 1e-3
+    reach_lr: float = 1e-3
+    init_alpha: float = 0.1
+    tau: float = 0.005
+    hidden: int = 1024
+    matmul_dtype: str = "float32"
+    discount: float | None = None  # None: 1 - 1/horizon (Table 3)
+    env_overrides: tuple[tuple[str, Any], ...] = ()  # e.g. (("ctrl_cost", 0.001),)
+    refresh_period: int = 8  # steps between refreshes of the environments' cached resets
+    chunk_iterations: int = 10  # iterations per compiled call (logging granularity)
+    eval_every: int = 500  # iterations between evaluations (0: only at the end)
+    eval_envs_per_space: int = 8  # deterministic episodes per goal space per evaluation
+    controllability_samples: int = 512  # replay states per goal space for the estimate
+    checkpoint_every: int = 1000  # iterations between checkpoints (0: only at the end)
+    seed: int = 0
+
+    @property
+    def samples_per_iter(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def total_samples(self) -> int:
+        return self.samples_per_iter * self.iterations
+
+    def validate(self) -> None:
+        if self.robot not in envs_lib.ROBOTS:
+            raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+        positive = [
+            "num_envs", "steps_per_iter", "updates_per_iter", "batch_size", "iterations",
+            "buffer_size", "hidden", "refresh_period", "chunk_iterations",
+            "eval_envs_per_space", "controllability_samples",
+        ]  # fmt: skip
+        for name in positive:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} must be a positive int")
+        for name in ("warmup_samples", "eval_every", "checkpoint_every", "seed"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name}={value!r} must be a non-negative int")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "reach_lr", "init_alpha", "tau"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}={value!r} must be a positive number")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(
+                f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}"
+            )
+        if self.samples_per_iter > self.buffer_size:
+            raise ValueError(
+                f"one iteration adds {self.samples_per_iter} samples (num_envs * steps_per_iter), "
+                f"more than buffer_size={self.buffer_size}"
+            )
+        if self.storage_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"storage_dtype={self.storage_dtype!r}; valid choices: 'float32', 'bfloat16'"
+            )
+        if self.matmul_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"matmul_dtype={self.matmul_dtype!r}; valid choices: 'float32', 'bfloat16'"
+            )
+        if self.discount is not None and not 0 < self.discount <= 1:
+            raise ValueError(f"discount={self.discount!r} must be in (0, 1] or None")
+        if self.tau > 1:
+            raise ValueError(f"tau={self.tau!r} must be in (0, 1]")
+        # Builds the environment config, which checks the overrides' names and values.
+        make_env(self)
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["env_overrides"] = dict(self.env_overrides)
+        return d
+
+    @staticmethod
+    def from_json(d: dict) -> SkillPretrainConfig:
+        d = dict(d)
+        d["env_overrides"] = tuple(sorted(d.get("env_overrides", {}).items()))
+        valid = {f.name for f in dataclasses.fields(SkillPretrainConfig)}
+        unknown = sorted(set(d) - valid)
+        if unknown:
+            raise ValueError(f"unknown config field(s) {unknown}; valid fields: {sorted(valid)}")
+        return SkillPretrainConfig(**d)
+
+
+def _preset(robot: str, name: str) -> SkillPretrainConfig:
+    walker = robot == "walker"
+    if name == "paper":
+        # Table 3 exactly: 20 (Walker) or 40 (Humanoid) environments, 1000 / 5000 samples and
+        # 50 updates per iteration, batch 256 / 1024, 10^4 / 3.7 * 10^4 iterations.
+        return SkillPretrainConfig(
+            robot=robot, preset=name,
+            num_envs=20 if walker else 40,
+            steps_per_iter=50 if walker else 125,
+            updates_per_iter=50,
+            batch_size=256 if walker else 1024,
+            iterations=10_000 if walker else 37_000,
+            warmup_samples=10_000,
+            eval_every=400 if walker else 500,
+            checkpoint_every=1000,
+        )  # fmt: skip
+    if name == "paper_parallel":
+        # Table 3's schedule (same samples, updates, batch and samples per update) collected by
+        # 1000 / 5000 environments taking one step per iteration instead of 20 / 40 taking 50 /
+        # 125. Replay holds the same data; only the ordering of collection changes. On a GPU a
+        # vectorized step costs about as much for 20 environments as for 1000, so this removes
+        # the 50x sequential environment latency of `paper`.
+        return dataclasses.replace(
+            _preset(robot, "paper"), preset=name,
+            num_envs=1000 if walker else 5000, steps_per_iter=1,
+        )  # fmt: skip
+    if name == "fast":
+        # Massively parallel: 4096 environments, larger batches, 4x fewer updates of 4x the
+        # batch (the same number of sampled transitions per update as `paper`), for about 4x
+        # the paper's samples in a fraction of its wall-clock.
+        return SkillPretrainConfig(
+            robot=robot, preset=name,
+            num_envs=4096, steps_per_iter=2 if walker else 4,
+            updates_per_iter=32, batch_size=1024 if walker else 2048,
+            iterations=4_000 if walker else 12_000,
+            warmup_samples=65_536,
+            eval_every=500, checkpoint_every=1000, chunk_iterations=25,
+        )  # fmt: skip
+    if name == "smoke":
+        # Tiny, for CPUs and tests: every stage runs, nothing is learned.
+        return SkillPretrainConfig(
+            robot=robot, preset=name,
+            num_envs=4, steps_per_iter=4, updates_per_iter=2, batch_size=32,
+            iterations=6, warmup_samples=32, buffer_size=2048, hidden=32,
+            chunk_iterations=3, eval_every=3, eval_envs_per_space=1,
+            controllability_samples=8, checkpoint_every=3,
+            env_overrides=(("horizon", 8),),
+        )  # fmt: skip
+    raise ValueError(f"unknown preset {name!r}; valid presets: {list(PRESET_NAMES)}")
+
+
+PRESET_NAMES = ("paper", "paper_parallel", "fast", "smoke")
+
+
+def preset(robot: str, name: str, **overrides) -> SkillPretrainConfig:
+    """A named preset for `robot`, with field overrides; validated."""
+    if robot not in envs_lib.ROBOTS:
+        raise ValueError(f"unknown robot {robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+    config = _preset(robot, name)
+    valid = [f.name for f in dataclasses.fields(config)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown config field(s) {unknown}; valid fields: {valid}")
+    config = dataclasses.replace(config, **overrides)
+    config.validate()
+    return config
+
+
+def make_env(config: SkillPretrainConfig) -> envs_lib.PretrainEnv:
+    return envs_lib.make(config.robot, "pretrain", **dict(config.env_overrides))
+
+
+# ------------------------------------------------------------------------------------------------
+# State
+
+
+@struct.dataclass
+class ReachState:
+    """The controllability Q-function R(s, a) ~ P(goal reached before the goal ends)."""
+
+    params: Any
+    target_params: Any
+    opt_state: Any
+
+
+@struct.dataclass
+class TrainState:
+    sac: sac_lib.SACState
+    reach: ReachState
+    replay: replay.ReplayState
+    envs: envs_lib.State  # batched over num_envs
+    key: Array
+    iteration: Array  # int32
+    samples: Array  # int32 environment samples collected so far
+
+
+def policy_input(obs: envs_lib.Observation) -> Array:
+    """The skill policy's input: concat(S^p, relative goal, goal-space mask)."""
+    return jnp.concatenate([obs.proprio, obs.extra], axis=-1)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Pretrainer:
+    """The pure functions of a pre-training run (all jittable); built by `make_pretrain`."""
+
+    config: SkillPretrainConfig
+    env: envs_lib.PretrainEnv
+    sac: sac_lib.SAC
+    reach_net: SkipQ
+    reach_opt: optax.GradientTransformation
+    discount: float
+
+    # -- init ----------------------------------------------------------------------------------
+
+    def init(self, key: Array) -> TrainState:
+        cfg = self.config
+        k_sac, k_reach, k_env, key = jax.random.split(key, 4)
+        env_states = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
+        obs = jnp.zeros((1, self.env.spec.observation_size))
+        act = jnp.zeros((1, self.env.spec.action_size))
+        reach_params = self.reach_net.init(k_reach, obs, act)
+        example = self._transition_example()
+        storage = jnp.float32 if cfg.storage_dtype == "float32" else jnp.bfloat16
+        return TrainState(
+            sac=self.sac.init(k_sac),
+            reach=ReachState(reach_params, reach_params, self.reach_opt.init(reach_params)),
+            replay=replay.init(example, cfg.buffer_size, storage),
+            envs=env_states,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            samples=jnp.zeros((), jnp.int32),
+        )
+
+    def _transition_example(self) -> dict:
+        spec = self.env.spec
+        f = jax.ShapeDtypeStruct
+        return {
+            "obs": f((spec.observation_size,), jnp.float32),
+            "action": f((spec.action_size,), jnp.float32),
+            "reward": f((), jnp.float32),
+            "next_obs": f((spec.observation_size,), jnp.float32),
+            "terminal": f((), jnp.float32),
+            "reached": f((), jnp.float32),  # the controllability Q's reward
+            "goal_done": f((), jnp.float32),  # the goal ended: the controllability Q stops there
+            "goal_features": f((spec.goal_feature_size,), jnp.float32),  # s^g of obs
+        }
+
+    # -- one iteration -------------------------------------------------------------------------
+
+    def collect(self, ts: TrainState) -> TrainState:
+        """`steps_per_iter` vectorized environment steps; transitions go to replay."""
+        cfg, env = self.config, self.env
+        n, nu = cfg.num_envs, env.spec.action_size
+        warm = ts.samples < cfg.warmup_samples
+
+        def one(carry, t):
+            states, key = carry
+            key, k_rand, k_pol, k_ref = jax.random.split(key, 4)
+            obs = policy_input(states.obs)
+            random = jax.random.uniform(k_rand, (n, nu), minval=-1.0, maxval=1.0)
+            policy = self.sac.act(ts.sac.actor_params, obs, k_pol)
+            action = jnp.where(warm, random, policy)
+            nxt = jax.vmap(env.step)(states, action)
+            transition = {
+                "obs": obs,
+                "action": action,
+                "reward": nxt.reward,
+                "next_obs": policy_input(nxt.next_obs),
+                "terminal": nxt.terminal,
+                "reached": nxt.info["reached"],
+                "goal_done": nxt.done,
+                "goal_features": states.obs.goal_features,
+            }
+            nxt = jax.lax.cond(
+                t % cfg.refresh_period == cfg.refresh_period - 1,
+                lambda s: envs_lib.refresh_initial_states(env, s, k_ref, self.refresh_count),
+                lambda s: s,
+                nxt,
+            )
+            episode = {
+                "reward": nxt.reward,
+                "reached": nxt.info["reached"],
+                "goal_done": nxt.done,
+                "fallen": nxt.info["fallen"],
+                "physics_error": nxt.info["physics_error"],
+            }
+            return (nxt, key), (transition, episode)
+
+        key, k_collect = jax.random.split(ts.key)
+        (states, _), (transitions, episode) = jax.lax.scan(
+            one, (ts.envs, k_collect), jnp.arange(cfg.steps_per_iter)
+        )
+        flat = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), transitions)
+        stats = {
+            "train/reward_per_step": jnp.mean(episode["reward"]),
+            "train/goals_ended": jnp.sum(episode["goal_done"]),
+            "train/goals_reached": jnp.sum(episode["reached"]),
+            "train/falls": jnp.sum(episode["fallen"]),
+            "train/physics_errors": jnp.sum(episode["physics_error"]),
+        }
+        ts = ts.replace(
+            envs=states,
+            replay=replay.add(ts.replay, flat),
+            key=key,
+            samples=ts.samples + cfg.samples_per_iter,
+        )
+        return ts, stats
+
+    @property
+    def refresh_count(self) -> int:
+        # Resets expected per refresh period: falls are frequent early on; reserve room for a
+        # quarter of the environments to reset within a period.
+        return max(1, self.config.num_envs // 4)
+
+    def reach_update(self, reach: ReachState, actor_params, batch: dict, key: Array):
+        """TD update of R: target = reached + (1 - goal_done) R_target(s', pi(s')), in [0, 1]."""
+        mean, _ = self.sac.actor.apply(actor_params, batch["next_obs"])
+        next_action = jnp.tanh(mean)
+        next_r = self.reach_net.apply(reach.target_params, batch["next_obs"], next_action)
+        target = batch["reached"] + (1.0 - batch["goal_done"]) * next_r
+        target = jax.lax.stop_gradient(jnp.clip(target, 0.0, 1.0))
+
+        def loss_fn(params):
+            r = self.reach_net.apply(params, batch["obs"], batch["action"])
+            return jnp.mean(jnp.square(r - target))
+
+        loss, grads = jax.value_and_grad(loss_fn)(reach.params)
+        updates, opt_state = self.reach_opt.update(grads, reach.opt_state, reach.params)
+        params = optax.apply_updates(reach.params, updates)
+        target_params = sac_lib.polyak_update(reach.target_params, params, self.config.tau)
+        return ReachState(params, target_params, opt_state), loss
+
+    def learn(self, ts: TrainState) -> tuple[TrainState, dict]:
+        """`updates_per_iter` SAC (and controllability) updates, skipped during warm-up."""
+        cfg = self.config
+
+        def updates(ts: TrainState):
+            def one(carry, key):
+                sac_state, reach = carry
+                k_sample, k_sac, k_reach = jax.random.split(key, 3)
+                batch = replay.sample(ts.replay, k_sample, cfg.batch_size)
+                sac_state, metrics = self.sac.update(sac_state, batch, k_sac)
+                reach, reach_loss = self.reach_update(reach, sac_state.actor_params, batch, k_reach)
+                return (sac_state, reach), {**metrics, "reach_loss": reach_loss}
+
+            key, k = jax.random.split(ts.key)
+            (sac_state, reach), metrics = jax.lax.scan(
+                one, (ts.sac, ts.reach), jax.random.split(k, cfg.updates_per_iter)
+            )
+            metrics = {f"learn/{k}": jnp.mean(v) for k, v in metrics.items()}
+            return ts.replace(sac=sac_state, reach=reach, key=key), metrics
+
+        def skip(ts: TrainState):
+            shapes = jax.eval_shape(updates, ts)[1]
+            return ts, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        return jax.lax.cond(ts.samples >= cfg.warmup_samples, updates, skip, ts)
+
+    def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
+        ts, collect_stats = self.collect(ts)
+        ts, learn_stats = self.learn(ts)
+        return ts.replace(iteration=ts.iteration + 1), {**collect_stats, **learn_stats}
+
+    def chunk(self, ts: TrainState, length: int) -> tuple[TrainState, dict]:
+        """`length` iterations in one lax.scan; metrics averaged (counts summed)."""
+        ts, stats = jax.lax.scan(lambda s, _: self.iteration(s), ts, None, length=length)
+        return ts, {
+            k: (jnp.sum(v) if k.startswith("train/") and k != "train/reward_per_step" else
+                jnp.mean(v))
+            for k, v in stats.items()
+        }  # fmt: skip
+
+    # -- progress measures ---------------------------------------------------------------------
+
+    def controllability(self, ts: TrainState, key: Array) -> Array:
+        """Per goal space: mean R(s, pi(s, g)) over replay states s and goals g ~ U[-1, 1]^F."""
+        cfg, space = self.config, self.env.goal_space
+        masks = space.subsets
+        m = cfg.controllability_samples
+        k_sample, k_goal = jax.random.split(key)
+        batch = replay.sample(ts.replay, k_sample, m)
+        p = self.env.spec.proprio_size
+        proprio, features = batch["obs"][:, :p], batch["goal_features"]
+
+        def per_space(mask, k):
+            mask_b = jnp.broadcast_to(mask, features.shape)
+            target = jax.vmap(gs.sample_goal, in_axes=(None, 0, 0, 0))(
+                space, jax.random.split(k, m), features, mask_b
+            )
+            rel = gs.relative_goal(space, features, target, mask_b)
+            obs = jnp.concatenate([proprio, rel, mask_b], axis=-1)
+            mean, _ = self.sac.actor.apply(ts.sac.actor_params, obs)
+            r = self.reach_net.apply(ts.reach.params, obs, jnp.tanh(mean))
+            return jnp.mean(jnp.clip(r, 0.0, 1.0))
+
+        return jax.vmap(per_space)(masks, jax.random.split(k_goal, masks.shape[0]))
+
+    def evaluate(self, actor_params) -> dict[str, Array]:
+        """Deterministic skill, `eval_envs_per_space` goals per goal space, fixed seeds.
+
+        Each episode draws one goal in its goal space and runs until that goal ends (reached,
+        horizon, or a fall). Returns per goal space the success rate and the mean final distance.
+        """
+        cfg, env = self.config, self.env
+        masks = env.goal_space.subsets
+        k = cfg.eval_envs_per_space
+        spaces = jnp.repeat(jnp.arange(masks.shape[0]), k)
+        keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), spaces.shape[0])
+
+        def start(key, space):
+            k_reset, k_goal = jax.random.split(key)
+            state = env.reset(k_reset)
+            features = state.obs.goal_features
+            target = gs.sample_goal(env.goal_space, k_goal, features, masks[space])
+            goal = state.task.replace(subset=space, mask=masks[space], target=target)
+            return state.replace(task=goal, obs=env.observe(state.data, features, goal))
+
+        states = jax.vmap(start)(keys, spaces)
+        horizon = env.config.horizon
+
+        def one(carry, _):
+            states, active, reached, final = carry
+            mean, _ = self.sac.actor.apply(actor_params, policy_input(states.obs))
+            nxt = jax.vmap(env.step)(states, jnp.tanh(mean))
+            ended = active & (nxt.done > 0)
+            reached = reached | (active & (nxt.info["reached"] > 0))
+            final = jnp.where(ended, nxt.info["distance"], final)
+            return (nxt, active & ~ended, reached, final), None
+
+        n = spaces.shape[0]
+        init = (states, jnp.ones(n, bool), jnp.zeros(n, bool), jnp.zeros(n))
+        (_, _, reached, final), _ = jax.lax.scan(one, init, None, length=horizon)
+        per_space = lambda x: x.reshape(masks.shape[0], k).mean(axis=1)  # noqa: E731
+        success = per_space(reached.astype(jnp.float32))
+        return {"success": success, "final_distance": per_space(final)}
+
+
+def make_pretrain(config: SkillPretrainConfig) -> Pretrainer:
+    config.validate()
+    env = make_env(config)
+    discount = config.discount if config.discount is not None else 1.0 - 1.0 / env.config.horizon
+    matmul = None if config.matmul_dtype == "float32" else jnp.bfloat16
+    sac_config = sac_lib.SACConfig(
+        discount=discount,
+        tau=config.tau,
+        actor_lr=config.actor_lr,
+        critic_lr=config.critic_lr,
+        alpha_lr=config.alpha_lr,
+        init_alpha=config.init_alpha,
+        hidden=config.hidden,
+        matmul_dtype=matmul,
+    )
+    agent = sac_lib.make_sac(env.spec.observation_size, env.spec.action_size, sac_config)
+    return Pretrainer(
+        config=config,
+        env=env,
+        sac=agent,
+        reach_net=SkipQ(config.hidden, matmul_dtype=matmul),
+        reach_opt=optax.adam(config.reach_lr),
+        discount=discount,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# The driver
+
+
+@dataclasses.dataclass
+class PretrainResult:
+    config: SkillPretrainConfig
+    state: TrainState
+    evaluation: dict[str, np.ndarray]  # last evaluation: success, final_distance per goal space
+    controllability: np.ndarray
+    out_dir: Path | None
+    wall_clock_s: float
+
+
+def pretrain(
+    config: SkillPretrainConfig,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> PretrainResult:
+    """Runs pre-training; with `out_dir`, writes metrics, checkpoints and the exported skill."""
+    from hsdjax.train.checkpoint import Checkpointer, export_skill
+
+    from hsdjax.train import logging as run_logging
+
+    trainer = make_pretrain(config)
+    out = Path(out_dir) if out_dir is not None else None
+    ckpt = Checkpointer(out / "checkpoints") if out is not None else None
+    state = trainer.init(jax.random.PRNGKey(config.seed))
+    if resume:
+        if ckpt is None or ckpt.latest_step() is None:
+            raise ValueError(f"--resume: no checkpoint found under {out}")
+        saved = ckpt.saved_config()
+        if saved != config.to_json():
+            diff = sorted(k for k in saved if saved.get(k) != config.to_json().get(k))
+            raise ValueError(f"--resume with a different configuration (fields {diff})")
+        state = ckpt.restore(state)
+    logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
+
+    chunk = jax.jit(trainer.chunk, static_argnums=1, donate_argnums=0)
+    evaluate = jax.jit(trainer.evaluate)
+    controllability = jax.jit(trainer.controllability)
+    names = gs.subset_names(trainer.env.goal_space)
+
+    start_iter = int(state.iteration)
+    t_start, last_eval, last_ctrl = time.perf_counter(), None, None
+    it = start_iter
+    while it < config.iterations:
+        length = min(config.chunk_iterations, config.iterations - it)
+        t0 = time.perf_counter()
+        state, stats = chunk(state, length)
+        stats = jax.device_get(stats)
+        dt = time.perf_counter() - t0
+        it = int(state.iteration)
+        record = {k: float(v) for k, v in stats.items()}
+        record.update(
+            iteration=it,
+            samples=int(state.samples),
+            chunk_s=dt,
+            env_steps_per_s=length * config.samples_per_iter / dt,
+            updates_per_s=length * config.updates_per_iter / dt,
+        )
+        due_eval = config.eval_every and it % config.eval_every < length or it >= config.iterations
+        if due_eval:
+            last_eval = jax.device_get(evaluate(state.sac.actor_params))
+            key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
+            last_ctrl = np.asarray(controllability(state, key))
+            record.update(eval_summary(last_eval, last_ctrl, names))
+        if logger is not None:
+            logger.log(record, done_iters=it - start_iter,
+                       total_iters=config.iterations - start_iter)  # fmt: skip
+        elif progress:
+            print(f"iter {it}/{config.iterations} samples {record['samples']} "
+                  f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
+        due_ckpt = config.checkpoint_every and it % config.checkpoint_every < length
+        if ckpt is not None and (due_ckpt or it >= config.iterations):
+            ckpt.save(it, state, config.to_json())
+    wall = time.perf_counter() - t_start
+    if out is not None:
+        ckpt.wait()
+        export_skill(out / "skill", trainer, state.sac.actor_params)
+        if last_eval is not None:
+            (out / "final_evaluation.json").write_text(json.dumps({
+                "goal_spaces": list(names),
+                "success": np.asarray(last_eval["success"]).tolist(),
+                "final_distance": np.asarray(last_eval["final_distance"]).tolist(),
+                "controllability": np.asarray(last_ctrl).tolist(),
+                "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
+            }, indent=1))  # fmt: skip
+        logger.close()
+    return PretrainResult(config, state, last_eval, last_ctrl, out, wall)
+
+
+def eval_summary(evaluation: dict, ctrl: np.ndarray, names) -> dict[str, float]:
+    success = np.asarray(evaluation["success"])
+    dist = np.asarray(evaluation["final_distance"])
+    out = {
+        "eval/success_mean": float(success.mean()),
+        "eval/final_distance_mean": float(dist.mean()),
+        "eval/controllability_mean": float(np.mean(ctrl)),
+    }
+    for i, name in enumerate(names):
+        out[f"eval_success/{name}"] = float(success[i])
+        out[f"controllability/{name}"] = float(ctrl[i])
+    return out
