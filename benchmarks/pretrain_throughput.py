@@ -1,0 +1,92 @@
+"""Throughput of the skill pre-training loop: env steps/s, updates/s, memory, projected wall-clock.
+
+    python benchmarks/pretrain_throughput.py                      # GPU: walker paper_parallel, fast
+    python benchmarks/pretrain_throughput.py --runs walker:smoke    # CPU check
+
+For each robot:preset the compiled chunk of `--iterations` iterations (environment steps and SAC
+updates; warm-up disabled so every iteration updates) is timed after compilation; the projection
+multiplies the measured time per iteration by the preset's iteration count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import device_facts, write_json  # noqa: E402
+
+from hsdjax.train.pretrain import make_pretrain, preset  # noqa: E402
+
+
+def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
+    config = preset(robot, name, warmup_samples=0, **overrides)
+    trainer = make_pretrain(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    chunk = jax.jit(trainer.chunk, static_argnums=1, donate_argnums=0)
+    t0 = time.perf_counter()
+    state, stats = chunk(state, iterations)
+    jax.block_until_ready(stats)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, stats = chunk(state, iterations)
+    jax.block_until_ready(stats)
+    run_s = time.perf_counter() - t0
+    per_iter = run_s / iterations
+    mem = jax.devices()[0].memory_stats() or {}
+    row = {
+        "robot": robot,
+        "preset": name,
+        "overrides": overrides,
+        "num_envs": config.num_envs,
+        "steps_per_iter": config.steps_per_iter,
+        "updates_per_iter": config.updates_per_iter,
+        "batch_size": config.batch_size,
+        "hidden": config.hidden,
+        "matmul_dtype": config.matmul_dtype,
+        "iterations_timed": iterations,
+        "compile_and_first_chunk_s": round(first, 1),
+        "env_steps_per_s": round(config.samples_per_iter / per_iter),
+        "updates_per_s": round(config.updates_per_iter / per_iter, 1),
+        "preset_iterations": config.iterations,
+        "projected_wall_clock_min": round(per_iter * config.iterations / 60, 1),
+        "peak_device_bytes": mem.get("peak_bytes_in_use"),
+        "losses_finite": bool(all(jax.numpy.isfinite(v) for v in jax.tree.leaves(stats))),
+    }
+    print(
+        f"{robot}:{name} {overrides}  {row['env_steps_per_s']:,} env steps/s  "
+        f"{row['updates_per_s']:,} updates/s  projected {row['projected_wall_clock_min']} min "
+        f"for {config.iterations} iterations  peak {row['peak_device_bytes']}",
+        flush=True,
+    )
+    return row
+
+
+def main(argv=None) -> None:
+    gpu = jax.devices()[0].platform == "gpu"
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    default = ["walker:paper_parallel", "walker:fast"] if gpu else ["walker:smoke"]
+    p.add_argument("--runs", nargs="+", default=default, help="robot:preset[:matmul_dtype]")
+    p.add_argument("--iterations", type=int, default=100 if gpu else 2)
+    p.add_argument("--out", default=None)
+    p.add_argument("--name", default=None)
+    args = p.parse_args(argv)
+    facts = device_facts()
+    rows = []
+    for run in args.runs:
+        parts = run.split(":")
+        overrides = {"matmul_dtype": parts[2]} if len(parts) > 2 else {}
+        rows.append(bench(parts[0], parts[1], args.iterations, overrides))
+        payload = {"benchmark": "pretrain_throughput", "device": facts, "rows": rows,
+                   "settings": vars(args)}  # fmt: skip
+        name = args.name or f"pretrain_throughput_{facts['platform']}"
+        path = write_json(name, payload, args.out)
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
