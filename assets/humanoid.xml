@@ -7,7 +7,7 @@
      for this and the other physics settings, with measurements. -->
 <mujoco model="humanoid">
   <compiler angle="degree"/>
-  <!-- 5 substeps of 5 ms make one 25 ms control step (hsdjax.robots.humanoid.SUBSTEPS). -->
+  <!-- 5 substeps of 5 ms make one 25 ms control step (`substeps` in hsdjax/robots/humanoid.py). -->
   <option timestep="0.005" iterations="4" ls_iterations="8" solver="Newton">
     <flag eulerdamp="disable"/>
   </option>

@@ -5,7 +5,7 @@
      Physics settings are explained, with measurements, in assets/README.md. -->
 <mujoco model="walker">
   <compiler angle="degree"/>
-  <!-- 5 substeps of 5 ms make one 25 ms control step (hsdjax.robots.walker.SUBSTEPS). -->
+  <!-- 5 substeps of 5 ms make one 25 ms control step (`substeps` in hsdjax/robots/walker.py). -->
   <option timestep="0.005" iterations="4" ls_iterations="8" solver="Newton">
     <flag eulerdamp="disable"/>
   </option>
