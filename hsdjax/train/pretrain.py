@@ -267,11 +267,15 @@ class Pretrainer:
         reach_params = self.reach_net.init(k_reach, obs, act)
         example = self._transition_example()
         storage = jnp.float32 if cfg.storage_dtype == "float32" else jnp.bfloat16
+        # Every leaf gets its own buffer: `pretrain` donates the state, and XLA refuses a buffer
+        # donated twice (the reach target starts as the online params; a reset's obs and
+        # next_obs, and its goal index and info["goal_space"], are the same arrays).
+        copy = lambda tree: jax.tree.map(jnp.copy, tree)  # noqa: E731
         return TrainState(
             sac=self.sac.init(k_sac),
-            reach=ReachState(reach_params, reach_params, self.reach_opt.init(reach_params)),
+            reach=ReachState(reach_params, copy(reach_params), self.reach_opt.init(reach_params)),
             replay=replay.init(example, cfg.buffer_size, storage),
-            envs=env_states,
+            envs=copy(env_states),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
             samples=jnp.zeros((), jnp.int32),
@@ -528,9 +532,8 @@ def pretrain(
     progress: bool = True,
 ) -> PretrainResult:
     """Runs pre-training; with `out_dir`, writes metrics, checkpoints and the exported skill."""
-    from hsdjax.train.checkpoint import Checkpointer, export_skill
-
     from hsdjax.train import logging as run_logging
+    from hsdjax.train.checkpoint import Checkpointer, export_skill
 
     trainer = make_pretrain(config)
     out = Path(out_dir) if out_dir is not None else None
@@ -539,11 +542,16 @@ def pretrain(
     if resume:
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
-        saved = ckpt.saved_config()
-        if saved != config.to_json():
-            diff = sorted(k for k in saved if saved.get(k) != config.to_json().get(k))
+        # Only `iterations` may change (extending a run); compare as JSON (tuples are lists).
+        saved, current = ckpt.saved_config(), json.loads(json.dumps(config.to_json()))
+        diff = sorted(k for k in saved.keys() | current.keys()
+                      if k != "iterations" and saved.get(k) != current.get(k))  # fmt: skip
+        if diff:
             raise ValueError(f"--resume with a different configuration (fields {diff})")
         state = ckpt.restore(state)
+    # Committed to the device like the chunk's outputs: with the uncommitted arrays of `init`,
+    # the second chunk call would see other argument signatures and compile the chunk again.
+    state = jax.device_put(state, jax.devices()[0])
     logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
 
     chunk = jax.jit(trainer.chunk, static_argnums=1, donate_argnums=0)

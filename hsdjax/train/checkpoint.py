@@ -1,0 +1,471 @@
+"""Checkpoints of pre-training runs (orbax) and the exported skill that high-level training loads.
+
+Checkpoints: `Checkpointer(directory)` wraps `orbax.checkpoint.CheckpointManager` with only the
+API that is stable across orbax-checkpoint 0.11.x and 0.12.x: `CheckpointManagerOptions`,
+`args.Composite` of `args.StandardSave` / `args.StandardRestore` (the state) and `args.JsonSave` /
+`args.JsonRestore` (the run's config and the state's layout). A step directory holds three items:
+
+    checkpoints/<step>/state    the TrainState's arrays, one entry per leaf, named by tree path
+    checkpoints/<step>/config   the run's configuration (JSON)
+    checkpoints/<step>/layout   {leaf path: [shape, dtype]} of every leaf (JSON), checked on restore
+
+Crash safety (what orbax guarantees, and what this class adds):
+- orbax writes a step into `<step>.orbax-checkpoint-tmp-<timestamp>/` and renames it to `<step>/`
+  only once every item is written (`AtomicRenameTemporaryPath`, orbax's default on local and
+  POSIX file systems; on GCS it writes `commit_success.txt` last instead). A run killed mid-save
+  leaves only the temporary directory, which orbax never lists as a step, so the previous step
+  stays the latest; `cleanup_tmp_directories=True` deletes such leftovers when the next
+  `Checkpointer` opens the directory.
+- orbax does NOT check what is inside a finalized `<step>/`: one damaged afterwards (contents
+  deleted, a copy cut short) is still listed and fails to restore. `latest_step`, `saved_config`
+  and `restore` therefore only consider steps whose three items are present, and `restore` falls
+  back to the next older step (with a warning) when reading a step fails. A later `save` of a
+  step at or below a damaged one deletes the damaged one first (orbax refuses to save a step at
+  or before its latest one).
+- `max_to_keep=2`: the newest checkpoint and the one before it, so one damaged step never loses
+  the run.
+
+Saves are asynchronous: `save` copies every array to host memory before returning (so the caller
+may donate or update the state at once: `pretrain` donates it to the next chunk) and orbax
+writes the copies in a background thread; `wait()` blocks until they are on disk. Zero-size
+arrays (mjx.Data has several) cannot be saved by orbax; they are left out and taken from the
+restore template, whose shapes they have by construction.
+
+Exported skill (`export_skill` / `load_skill`), a directory with:
+
+    policy.msgpack   flax.serialization.to_bytes of the actor's params
+    skill.json       robot, training config, network shape, goal space (with its 31 subsets),
+                     environment spec sizes and S^+ layout, environment config
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import warnings
+from pathlib import Path
+from typing import Any
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+from flax.traverse_util import flatten_dict
+
+from hsdjax import goal_spaces as gs
+from hsdjax.nets import LOG_STD_MAX, LOG_STD_MIN, TanhGaussianPolicy
+
+MAX_TO_KEEP = 2
+_ITEMS = ("state", "config", "layout")
+
+# ------------------------------------------------------------------------------------------------
+# Flattening: a TrainState <-> a flat dict of arrays named by tree path
+
+
+def _leaf_name(path) -> str:
+    tokens = re.findall(r"[A-Za-z0-9_]+", jax.tree_util.keystr(path))
+    return "__".join(tokens) or "root"
+
+
+def _flatten(tree: Any) -> tuple[list[str], list[Any], Any]:
+    leaves_with_paths, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    names = [_leaf_name(p) for p, _ in leaves_with_paths]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"state leaves with clashing checkpoint names: {dup[:5]}")
+    return names, [leaf for _, leaf in leaves_with_paths], treedef
+
+
+def _layout(names: list[str], leaves: list[Any]) -> dict[str, list]:
+    return {
+        n: [list(np.shape(x)), str(np.dtype(x.dtype))] for n, x in zip(names, leaves, strict=True)
+    }
+
+
+def _layout_diff(saved: dict, expected: dict) -> str:
+    missing = sorted(set(expected) - set(saved))
+    extra = sorted(set(saved) - set(expected))
+    changed = sorted(n for n in set(saved) & set(expected) if saved[n] != expected[n])
+    parts = []
+    if missing:
+        parts.append(f"not in the checkpoint: {missing[:5]}")
+    if extra:
+        parts.append(f"only in the checkpoint: {extra[:5]}")
+    if changed:
+        n = changed[0]
+        parts.append(
+            f"{len(changed)} leaves differ in shape/dtype, e.g. {n}: checkpoint {saved[n]}, "
+            f"template {expected[n]}"
+        )
+    return "; ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkpointer
+
+
+class Checkpointer:
+    """Asynchronous, crash-safe checkpoints of a pytree and a JSON config (see the module doc)."""
+
+    def __init__(self, directory: str | Path):
+        self.directory = Path(directory).expanduser().resolve()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=MAX_TO_KEEP,
+            create=True,
+            cleanup_tmp_directories=True,
+            enable_async_checkpointing=True,
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+        self.restored_step: int | None = None  # the step `restore` last read
+
+    # -- steps ---------------------------------------------------------------------------------
+
+    def _is_complete(self, step: int) -> bool:
+        step_dir = self.directory / str(step)
+        return all(
+            (step_dir / item).is_dir() and any((step_dir / item).iterdir()) for item in _ITEMS
+        )
+
+    def _complete_steps(self) -> list[int]:
+        """Finalized steps whose items are all present, newest first."""
+        steps = sorted(self._manager.all_steps(), reverse=True)
+        good = [s for s in steps if self._is_complete(s)]
+        for s in steps:
+            if s not in good:
+                warnings.warn(
+                    f"checkpoint step {s} in {self.directory} is incomplete (damaged after it was "
+                    "written); ignoring it",
+                    stacklevel=3,
+                )
+        return good
+
+    def latest_step(self) -> int | None:
+        """The newest complete checkpoint on disk (an in-flight async save is not counted)."""
+        steps = self._complete_steps()
+        return steps[0] if steps else None
+
+    # -- save ----------------------------------------------------------------------------------
+
+    def save(self, step: int, state: Any, config_json: dict) -> None:
+        """Starts saving `state` and `config_json` as `step`; returns once arrays are on host."""
+        step = int(step)
+        stale = [s for s in self._manager.all_steps() if s >= step]
+        if stale:
+            self._manager.wait_until_finished()
+            for s in stale:
+                warnings.warn(
+                    f"replacing checkpoint step {s} in {self.directory} by a save of step {step}",
+                    stacklevel=2,
+                )
+                self._manager.delete(s)
+        names, leaves, _ = _flatten(state)
+        # Copies now, so the caller may donate or change `state` while orbax writes in background.
+        host = {
+            n: np.array(x, copy=True) for n, x in zip(names, leaves, strict=True) if np.size(x) > 0
+        }
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(host),
+            config=ocp.args.JsonSave(config_json),
+            layout=ocp.args.JsonSave(_layout(names, leaves)),
+        )
+        if not self._manager.save(step, args=args):
+            raise RuntimeError(f"orbax did not save step {step} in {self.directory}")
+
+    def wait(self) -> None:
+        """Blocks until every started save is on disk."""
+        self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()
+
+    # -- restore -------------------------------------------------------------------------------
+
+    def _read_json(self, step: int, item: str) -> dict:
+        args = ocp.args.Composite(**{item: ocp.args.JsonRestore()})
+        return self._manager.restore(step, args=args)[item]
+
+    def _require_steps(self) -> list[int]:
+        steps = self._complete_steps()
+        if not steps:
+            raise ValueError(f"no checkpoint found in {self.directory}")
+        return steps
+
+    def saved_config(self) -> dict:
+        """The config JSON of the latest complete checkpoint."""
+        return self._read_json(self._require_steps()[0], "config")
+
+    def restore(self, template: Any) -> Any:
+        """The latest checkpoint, in the structure, dtypes and shardings of `template`.
+
+        `template` is a freshly initialized state of the same run (e.g. `Pretrainer.init`).
+        Raises ValueError when the checkpoint's layout (leaf paths, shapes, dtypes) differs.
+        """
+        steps = self._require_steps()
+        names, leaves, treedef = _flatten(template)
+        expected = _layout(names, leaves)
+        abstract = {
+            n: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=getattr(x, "sharding", None))
+            for n, x in zip(names, leaves, strict=True)
+            if np.size(x) > 0
+        }
+        first_error: Exception | None = None
+        for i, step in enumerate(steps):
+            try:
+                saved_layout = self._read_json(step, "layout")
+                if saved_layout != expected:
+                    # A different run or code version, not a damaged checkpoint: no fallback.
+                    raise _LayoutMismatch(
+                        f"checkpoint step {step} in {self.directory} does not match the "
+                        f"state to restore into: {_layout_diff(saved_layout, expected)}"
+                    )
+                args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+                restored = self._manager.restore(step, args=args)["state"]
+            except _LayoutMismatch as e:
+                raise ValueError(str(e)) from None
+            except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
+                first_error = first_error or e
+                if i + 1 < len(steps):
+                    warnings.warn(
+                        f"could not restore checkpoint step {step} ({type(e).__name__}: {e}); "
+                        f"falling back to step {steps[i + 1]}",
+                        stacklevel=2,
+                    )
+                continue
+            out = []
+            for n, x in zip(names, leaves, strict=True):
+                if n not in abstract:  # zero-size: a fresh buffer (the state may be donated)
+                    out.append(_fresh_empty(x))
+                    continue
+                r = restored[n]
+                if tuple(r.shape) != tuple(np.shape(x)) or r.dtype != x.dtype:
+                    raise ValueError(f"restored {n} has {r.shape} {r.dtype}, expected "
+                                     f"{np.shape(x)} {x.dtype}")  # fmt: skip
+                out.append(r)
+            self.restored_step = step
+            return jax.tree_util.tree_unflatten(treedef, out)
+        raise RuntimeError(
+            f"no checkpoint in {self.directory} could be restored (tried steps {steps})"
+        ) from first_error
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class _LayoutMismatch(Exception):
+    pass
+
+
+def _fresh_empty(x: Any) -> jax.Array:
+    empty = np.zeros(np.shape(x), x.dtype)
+    sharding = getattr(x, "sharding", None)
+    return jax.device_put(empty, sharding) if sharding is not None else jnp.asarray(empty)
+
+
+# ------------------------------------------------------------------------------------------------
+# Exported skill
+
+SKILL_FORMAT = "hsdjax-skill"
+SKILL_VERSION = 1
+POLICY_FILE = "policy.msgpack"
+SKILL_FILE = "skill.json"
+
+
+def _dtype_name(dtype: Any) -> str:
+    return "float32" if dtype is None else jnp.dtype(dtype).name
+
+
+def goal_space_json(space: gs.GoalSpace) -> dict:
+    names = list(space.names)
+    delta = np.asarray(space.delta, bool)
+    twist = np.asarray(space.twist, bool)
+    return {
+        "names": names,
+        "low": np.asarray(space.low, np.float64).tolist(),
+        "high": np.asarray(space.high, np.float64).tolist(),
+        "delta": [n for n, d in zip(names, delta, strict=True) if d],
+        "twist": [n for n, t in zip(names, twist, strict=True) if t],
+        "primitives": [list(p) for p in space.primitives],
+        "primitive_names": list(space.primitive_names),
+        "subsets": [
+            {"name": name, "features": list(features), "primitives": list(prims)}
+            for name, features, prims in zip(
+                gs.subset_names(space),
+                gs.subset_features(space),
+                gs.subset_primitives(space),
+                strict=True,
+            )
+        ],
+    }
+
+
+def _goal_space_from_json(d: dict) -> gs.GoalSpace:
+    return gs.make_goal_space(
+        names=d["names"],
+        low=d["low"],
+        high=d["high"],
+        primitives=d["primitives"],
+        primitive_names=d["primitive_names"],
+        delta=d["delta"],
+        twist=d["twist"],
+    )
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def export_skill(directory: str | Path, trainer: Any, actor_params: Any) -> Path:
+    """Writes `policy.msgpack` and `skill.json` for the skill policy of `trainer` (a Pretrainer).
+
+    Files are written to temporary names and renamed, so a reader never sees half a file;
+    `skill.json` is written last.
+    """
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    sac, env = trainer.sac, trainer.env
+    spec = env.spec
+    actor = sac.actor
+    network = {
+        "type": "TanhGaussianPolicy",
+        "input": "concat(proprio, extra)",
+        "output": "pre-tanh (mean, log_std); deterministic action tanh(mean)",
+        "obs_size": int(sac.obs_dim),
+        "action_size": int(sac.action_dim),
+        "hidden": int(getattr(actor, "hidden", sac.config.hidden)),
+        "depth": int(getattr(actor, "depth", sac.config.depth)),
+        "matmul_dtype": _dtype_name(getattr(actor, "matmul_dtype", sac.config.matmul_dtype)),
+        "log_std_min": float(getattr(actor, "log_std_min", LOG_STD_MIN)),
+        "log_std_max": float(getattr(actor, "log_std_max", LOG_STD_MAX)),
+    }
+    if network["obs_size"] != spec.observation_size or network["action_size"] != spec.action_size:
+        raise ValueError(f"network sizes {network} do not match the environment spec {spec}")
+    skill = {
+        "format": SKILL_FORMAT,
+        "version": SKILL_VERSION,
+        "robot": spec.robot,
+        "train_config": trainer.config.to_json(),
+        "network": network,
+        "goal_space": goal_space_json(env.goal_space),
+        "env_spec": {
+            "robot": spec.robot,
+            "task": spec.task,
+            "proprio_size": int(spec.proprio_size),
+            "extra_size": int(spec.extra_size),
+            "goal_feature_size": int(spec.goal_feature_size),
+            "action_size": int(spec.action_size),
+            "observation_size": int(spec.observation_size),
+            "action_low": float(spec.action_low),
+            "action_high": float(spec.action_high),
+            "episode_length": int(spec.episode_length),
+            "control_dt": float(spec.control_dt),
+            "extra_layout": [[name, int(size)] for name, size in spec.extra_layout],
+        },
+        "env_config": dataclasses.asdict(env.config),
+        "files": {"params": POLICY_FILE},
+    }
+    _write_atomic(out / POLICY_FILE, flax.serialization.to_bytes(jax.device_get(actor_params)))
+    _write_atomic(out / SKILL_FILE, json.dumps(skill, indent=1).encode())
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Skill:
+    """A pre-trained skill policy: pi(a | concat(S^p, relative goal, goal-space mask))."""
+
+    config: dict  # the whole skill.json
+    params: Any
+    goal_space: gs.GoalSpace
+    policy: TanhGaussianPolicy
+
+    @property
+    def obs_size(self) -> int:
+        return int(self.config["network"]["obs_size"])
+
+    @property
+    def action_size(self) -> int:
+        return int(self.config["network"]["action_size"])
+
+    def act(self, obs: jax.Array) -> jax.Array:
+        """Deterministic action tanh(mean) in [-1, 1]; obs (..., obs_size). Jittable."""
+        mean, _ = self.policy.apply(self.params, jnp.asarray(obs, jnp.float32))
+        return jnp.tanh(mean)
+
+
+def _check_goal_space(robot: str, space: gs.GoalSpace) -> None:
+    make = getattr(gs, f"{robot}_goal_space", None)
+    if make is None:
+        return
+    ref = make()
+    same = (
+        ref.names == space.names
+        and ref.primitives == space.primitives
+        and ref.primitive_names == space.primitive_names
+        and np.allclose(ref.low, space.low)
+        and np.allclose(ref.high, space.high)
+        and np.array_equal(ref.delta, space.delta)
+        and np.array_equal(ref.twist, space.twist)
+    )
+    if not same:
+        raise ValueError(
+            f"the skill's goal space differs from hsdjax.goal_spaces.{robot}_goal_space(): it was "
+            f"trained with another definition ({goal_space_json(space)['names']} "
+            f"low={np.asarray(space.low).tolist()} high={np.asarray(space.high).tolist()})"
+        )
+
+
+def load_skill(directory: str | Path) -> Skill:
+    """Loads a skill written by `export_skill`; ValueError if `directory` holds none."""
+    d = Path(directory)
+    skill_file, policy_file = d / SKILL_FILE, d / POLICY_FILE
+    if not skill_file.is_file() or not policy_file.is_file():
+        raise ValueError(
+            f"no exported skill in {d}: expected {SKILL_FILE} and {POLICY_FILE} "
+            "(written by hsdjax.train.checkpoint.export_skill at the end of pre-training)"
+        )
+    config = json.loads(skill_file.read_text())
+    if config.get("format") != SKILL_FORMAT:
+        raise ValueError(f"{skill_file} is not an hsdjax skill (format={config.get('format')!r})")
+    if config.get("version") != SKILL_VERSION:
+        raise ValueError(f"{skill_file}: unsupported skill version {config.get('version')!r}")
+    net = config["network"]
+    goal_space = _goal_space_from_json(config["goal_space"])
+    _check_goal_space(config["robot"], goal_space)
+    if len(gs.subset_names(goal_space)) != len(config["goal_space"]["subsets"]) or any(
+        s["name"] != name or tuple(s["features"]) != features
+        for s, name, features in zip(
+            config["goal_space"]["subsets"], gs.subset_names(goal_space),
+            gs.subset_features(goal_space), strict=True,
+        )
+    ):  # fmt: skip
+        raise ValueError(f"{skill_file}: the saved goal-space subsets do not match the definition")
+    matmul = None if net["matmul_dtype"] == "float32" else jnp.dtype(net["matmul_dtype"])
+    policy = TanhGaussianPolicy(
+        action_dim=int(net["action_size"]),
+        hidden=int(net["hidden"]),
+        depth=int(net["depth"]),
+        log_std_min=float(net["log_std_min"]),
+        log_std_max=float(net["log_std_max"]),
+        matmul_dtype=matmul,
+    )
+    shapes = jax.eval_shape(
+        policy.init, jax.random.PRNGKey(0), jnp.zeros((1, int(net["obs_size"])), jnp.float32)
+    )
+    raw = flax.serialization.msgpack_restore(policy_file.read_bytes())
+    expected = {k: (tuple(v.shape), str(v.dtype)) for k, v in flatten_dict(shapes).items()}
+    got = {
+        k: (tuple(np.shape(v)), str(np.asarray(v).dtype))
+        for k, v in (flatten_dict(raw) if isinstance(raw, dict) else {}).items()
+    }
+    if got != expected:
+        raise ValueError(f"{policy_file} does not hold the parameters of the network {net}")
+    params = jax.tree.map(jnp.asarray, raw)
+    return Skill(config=config, params=params, goal_space=goal_space, policy=policy)

@@ -1,0 +1,167 @@
+"""Run logging: config.json, metrics.jsonl, TensorBoard scalars and one progress line per record.
+
+    out_dir/config.json     the run's configuration, written when the logger is created
+    out_dir/metrics.jsonl   one JSON object per record (appended: a resumed run adds to it)
+    out_dir/tb/             TensorBoard event files (tensorboardX), step = record["samples"]
+
+Numbers in metrics.jsonl are floats (ints stay ints); a non-finite value is written as null so
+every line is strict JSON. A missing key never raises: the progress line shows what is there.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+# (record key, label in the progress line)
+PROGRESS_METRICS = (
+    ("learn/critic_loss", "critic"),
+    ("train/reward_per_step", "rew/step"),
+    ("eval/success_mean", "success"),
+    ("eval/controllability_mean", "ctrl"),
+)
+
+
+def _number(v: Any) -> float | int | None:
+    """A JSON-safe number: ints (not bools) stay ints, the rest float, non-finite -> None."""
+    if isinstance(v, bool):
+        return int(v)
+    if isinstance(v, int):
+        return v
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _clean(record: dict) -> dict:
+    out = {}
+    for k, v in record.items():
+        if isinstance(v, str):
+            out[str(k)] = v
+        else:
+            out[str(k)] = _number(v)
+    return out
+
+
+def format_duration(seconds: float) -> str:
+    if not math.isfinite(seconds) or seconds < 0:
+        return "?"
+    s = int(round(seconds))
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+def _si(x: float) -> str:
+    for scale, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:.3g}{suffix}"
+    return f"{x:.3g}"
+
+
+class RunLogger:
+    """Writes records to metrics.jsonl and TensorBoard and prints progress (see module doc)."""
+
+    def __init__(self, out_dir: str | Path, config_json: dict, progress: bool = True):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.progress = progress
+        (self.out_dir / "config.json").write_text(json.dumps(config_json, indent=1, default=str))
+        self._metrics = open(self.out_dir / "metrics.jsonl", "a")  # noqa: SIM115
+        self._tb = None
+        try:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.out_dir / "tb"))
+        except ImportError:
+            warnings.warn("tensorboardX is not installed: no TensorBoard logs", stacklevel=2)
+        self._t0 = time.perf_counter()
+        self._last_time: float | None = None
+        self._last_done: int | None = None
+        self._iter_times: list[float] = []  # seconds per iteration, one entry per record
+        self._label = f"{config_json.get('robot', '')}/{config_json.get('preset', '')}".strip("/")
+
+    def log(self, record: dict, done_iters: int, total_iters: int) -> None:
+        """Appends `record`; `done_iters` of `total_iters` iterations of this call are done."""
+        now = time.perf_counter()
+        rec = _clean(record)
+        rec.setdefault("wall_s", now - self._t0)
+        self._metrics.write(json.dumps(rec) + "\n")
+        self._metrics.flush()
+        step = rec.get("samples")
+        step = int(step) if isinstance(step, int | float) else None
+        if self._tb is not None:
+            for k, v in rec.items():
+                if isinstance(v, int | float) and k not in ("samples",):
+                    self._tb.add_scalar(k, v, global_step=step)
+            self._tb.flush()
+        self._update_timing(rec, now, done_iters)
+        if self.progress:
+            print(self.progress_line(rec, done_iters, total_iters), file=sys.stdout, flush=True)
+
+    def _update_timing(self, rec: dict, now: float, done_iters: int) -> None:
+        prev_done = self._last_done if self._last_done is not None else 0
+        n = done_iters - prev_done
+        if n > 0:
+            if self._last_time is None:
+                # The first chunk includes compilation: use its own run time, not the wall time.
+                chunk_s = rec.get("chunk_s")
+                dt = chunk_s if isinstance(chunk_s, int | float) else now - self._t0
+            else:
+                dt = now - self._last_time  # includes evaluation and checkpointing
+            self._iter_times.append(dt / n)
+        self._last_time, self._last_done = now, done_iters
+
+    def eta_seconds(self, done_iters: int, total_iters: int) -> float:
+        """Remaining iterations times the mean time per iteration so far (first chunk excluded
+        once there are others: it holds the compilation)."""
+        times = self._iter_times[1:] or self._iter_times
+        if not times:
+            return float("nan")
+        return max(total_iters - done_iters, 0) * sum(times) / len(times)
+
+    def progress_line(self, rec: dict, done_iters: int, total_iters: int) -> str:
+        it = rec.get("iteration")
+        if isinstance(it, int | float):
+            total = int(it) - done_iters + total_iters  # absolute: a resumed run started later
+            parts = [f"it {int(it)}/{total}"]
+        else:
+            parts = [f"it {done_iters}/{total_iters}"]
+        if total_iters > 0:
+            parts[0] += f" ({100.0 * done_iters / total_iters:.0f}%)"
+        if self._label:
+            parts[0] = f"[{self._label}] {parts[0]}"
+        for key, fmt in (
+            ("samples", lambda v: f"{_si(v)} samples"),
+            ("env_steps_per_s", lambda v: f"{_si(v)} env steps/s"),
+            ("updates_per_s", lambda v: f"{_si(v)} upd/s"),
+        ):
+            v = rec.get(key)
+            if isinstance(v, int | float):
+                parts.append(fmt(v))
+        parts.append(f"ETA {format_duration(self.eta_seconds(done_iters, total_iters))}")
+        for key, label in PROGRESS_METRICS:
+            if key in rec:
+                v = rec[key]
+                parts.append(f"{label} {v:.4g}" if isinstance(v, int | float) else f"{label} nan")
+        return " | ".join(parts)
+
+    def close(self) -> None:
+        if not self._metrics.closed:
+            self._metrics.close()
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+
+    def __enter__(self) -> RunLogger:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
