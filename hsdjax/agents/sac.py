@@ -171,6 +171,12 @@ class SAC:
     actor_optimizer: optax.GradientTransformation
     critic_optimizer: optax.GradientTransformation
     alpha_optimizer: optax.GradientTransformation
+    # Data parallelism: inside shard_map/pmap over this axis, gradients (and metrics) are averaged
+    # across devices, so every device applies the same update to its replicated parameters.
+    axis_name: str | None = None
+
+    def _mean(self, tree: PyTree) -> PyTree:
+        return tree if self.axis_name is None else jax.lax.pmean(tree, self.axis_name)
 
     def init(self, key: Array) -> SACState:
         """Fresh parameters; the target critic starts as a copy of the online critic."""
@@ -225,6 +231,7 @@ class SAC:
         (c_loss, q), c_grads = jax.value_and_grad(critic_objective, has_aux=True)(
             state.critic_params
         )
+        c_grads = self._mean(c_grads)
         c_updates, critic_opt_state = self.critic_optimizer.update(
             c_grads, state.critic_opt_state, state.critic_params
         )
@@ -239,12 +246,13 @@ class SAC:
         (a_loss, log_prob), a_grads = jax.value_and_grad(actor_objective, has_aux=True)(
             state.actor_params
         )
+        a_grads = self._mean(a_grads)
         a_updates, actor_opt_state = self.actor_optimizer.update(
             a_grads, state.actor_opt_state, state.actor_params
         )
         actor_params = optax.apply_updates(state.actor_params, a_updates)
 
-        t_grad = jax.grad(alpha_loss)(state.log_alpha, log_prob, self.target_entropy)
+        t_grad = self._mean(jax.grad(alpha_loss)(state.log_alpha, log_prob, self.target_entropy))
         t_updates, alpha_opt_state = self.alpha_optimizer.update(
             t_grad, state.alpha_opt_state, state.log_alpha
         )
@@ -262,13 +270,15 @@ class SAC:
             alpha_opt_state=alpha_opt_state,
             step=state.step + 1,
         )
-        metrics = {
-            "critic_loss": c_loss,
-            "actor_loss": a_loss,
-            "alpha": alpha,
-            "entropy": -jnp.mean(log_prob),
-            "q_mean": jnp.mean(q),
-        }
+        metrics = self._mean(
+            {
+                "critic_loss": c_loss,
+                "actor_loss": a_loss,
+                "alpha": alpha,
+                "entropy": -jnp.mean(log_prob),
+                "q_mean": jnp.mean(q),
+            }
+        )
         return new_state, metrics
 
     def multi_update(
@@ -302,6 +312,7 @@ def make_sac(
     config: SACConfig | None = None,
     actor: nn.Module | None = None,
     critic: nn.Module | None = None,
+    axis_name: str | None = None,
 ) -> SAC:
     """Build SAC; default networks are TanhGaussianPolicy / TwinQ shaped by ``config``."""
     config = SACConfig() if config is None else config
@@ -327,4 +338,5 @@ def make_sac(
         actor_optimizer=optax.adam(config.actor_lr),
         critic_optimizer=optax.adam(config.critic_lr),
         alpha_optimizer=optax.adam(config.alpha_lr),
+        axis_name=axis_name,
     )

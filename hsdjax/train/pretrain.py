@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
@@ -33,6 +35,9 @@ from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
 
 Array = jax.Array
+
+# The mesh axis that environments, replay and mini-batches are split over (data parallelism).
+DATA_AXIS = "data"
 
 # Evaluation episodes use these seeds in every evaluation of every run, so numbers compare.
 EVAL_SEED = 20211206
@@ -255,10 +260,26 @@ class Pretrainer:
     reach_net: SkipQ
     reach_opt: optax.GradientTransformation
     discount: float
+    mesh: Mesh  # devices of the data-parallel axis; `config` sizes are totals over all of them
+
+    @property
+    def num_devices(self) -> int:
+        return self.mesh.size
+
+    @property
+    def local_envs(self) -> int:
+        return self.config.num_envs // self.num_devices
+
+    @property
+    def local_batch(self) -> int:
+        return self.config.batch_size // self.num_devices
 
     # -- init ----------------------------------------------------------------------------------
 
     def init(self, key: Array) -> TrainState:
+        """The global state: environments and replay are split over the devices along their
+        leading axis (each device owns a contiguous block and its own write pointer); networks,
+        optimizers and counters are replicated. Put it on the devices with `shardings`."""
         cfg = self.config
         k_sac, k_reach, k_env, key = jax.random.split(key, 4)
         env_states = jax.vmap(self.env.reset)(jax.random.split(k_env, cfg.num_envs))
@@ -274,12 +295,33 @@ class Pretrainer:
         return TrainState(
             sac=self.sac.init(k_sac),
             reach=ReachState(reach_params, copy(reach_params), self.reach_opt.init(reach_params)),
-            replay=replay.init(example, cfg.buffer_size, storage),
+            replay=self._split_pointers(replay.init(example, cfg.buffer_size, storage)),
             envs=copy(env_states),
-            key=key,
+            key=jax.random.split(key, self.num_devices),
             iteration=jnp.zeros((), jnp.int32),
             samples=jnp.zeros((), jnp.int32),
         )
+
+    def _split_pointers(self, buffer: replay.ReplayState) -> replay.ReplayState:
+        zeros = lambda: jnp.zeros((self.num_devices,), jnp.int32)  # noqa: E731  (two buffers)
+        return buffer.replace(insert_pos=zeros(), size=zeros())
+
+    def partition_specs(self) -> TrainState:
+        """A TrainState-shaped prefix tree of PartitionSpecs (see `init`)."""
+        split = P(DATA_AXIS)
+        return TrainState(
+            sac=P(), reach=P(),
+            replay=replay.ReplayState(data=split, insert_pos=split, size=split),
+            envs=split, key=split, iteration=P(), samples=P(),
+        )  # fmt: skip
+
+    def shardings(self, ts: TrainState) -> TrainState:
+        """NamedShardings for every leaf of `ts`, for jax.device_put."""
+        specs = self.partition_specs()
+        return jax.tree.map(
+            lambda spec, sub: jax.tree.map(lambda _: NamedSharding(self.mesh, spec), sub),
+            specs, ts, is_leaf=lambda x: isinstance(x, P),
+        )  # fmt: skip
 
     def _transition_example(self) -> dict:
         spec = self.env.spec
@@ -300,7 +342,7 @@ class Pretrainer:
     def collect(self, ts: TrainState) -> TrainState:
         """`steps_per_iter` vectorized environment steps; transitions go to replay."""
         cfg, env = self.config, self.env
-        n, nu = cfg.num_envs, env.spec.action_size
+        n, nu = self.local_envs, env.spec.action_size
         warm = ts.samples < cfg.warmup_samples
 
         def one(carry, t):
@@ -360,7 +402,7 @@ class Pretrainer:
     def refresh_count(self) -> int:
         # Resets expected per refresh period: falls are frequent early on; reserve room for a
         # quarter of the environments to reset within a period.
-        return max(1, self.config.num_envs // 4)
+        return max(1, self.local_envs // 4)
 
     def reach_update(self, reach: ReachState, actor_params, batch: dict, key: Array):
         """TD update of R: target = reached + (1 - goal_done) R_target(s', pi(s')), in [0, 1]."""
@@ -375,6 +417,7 @@ class Pretrainer:
             return jnp.mean(jnp.square(r - target))
 
         loss, grads = jax.value_and_grad(loss_fn)(reach.params)
+        grads = self.sac._mean(grads)  # data-parallel average, as for the SAC networks
         updates, opt_state = self.reach_opt.update(grads, reach.opt_state, reach.params)
         params = optax.apply_updates(reach.params, updates)
         target_params = sac_lib.polyak_update(reach.target_params, params, self.config.tau)
@@ -388,10 +431,10 @@ class Pretrainer:
             def one(carry, key):
                 sac_state, reach = carry
                 k_sample, k_sac, k_reach = jax.random.split(key, 3)
-                batch = replay.sample(ts.replay, k_sample, cfg.batch_size)
+                batch = replay.sample(ts.replay, k_sample, self.local_batch)
                 sac_state, metrics = self.sac.update(sac_state, batch, k_sac)
                 reach, reach_loss = self.reach_update(reach, sac_state.actor_params, batch, k_reach)
-                return (sac_state, reach), {**metrics, "reach_loss": reach_loss}
+                return (sac_state, reach), {**metrics, "reach_loss": self.sac._mean(reach_loss)}
 
             key, k = jax.random.split(ts.key)
             (sac_state, reach), metrics = jax.lax.scan(
@@ -411,14 +454,45 @@ class Pretrainer:
         ts, learn_stats = self.learn(ts)
         return ts.replace(iteration=ts.iteration + 1), {**collect_stats, **learn_stats}
 
-    def chunk(self, ts: TrainState, length: int) -> tuple[TrainState, dict]:
-        """`length` iterations in one lax.scan; metrics averaged (counts summed)."""
+    def local_chunk(self, ts: TrainState, length: int) -> tuple[TrainState, dict]:
+        """One device's `length` iterations in one lax.scan; metrics averaged (counts summed)
+        over iterations and devices. Runs inside `chunk`'s shard_map, on this device's block."""
+        ts = ts.replace(
+            replay=ts.replay.replace(insert_pos=ts.replay.insert_pos[0], size=ts.replay.size[0]),
+            key=ts.key[0],
+        )
         ts, stats = jax.lax.scan(lambda s, _: self.iteration(s), ts, None, length=length)
-        return ts, {
-            k: (jnp.sum(v) if k.startswith("train/") and k != "train/reward_per_step" else
-                jnp.mean(v))
+        is_count = lambda k: k.startswith("train/") and k != "train/reward_per_step"  # noqa: E731
+        stats = {
+            k: jax.lax.psum(jnp.sum(v), DATA_AXIS) if is_count(k)
+            else jax.lax.pmean(jnp.mean(v), DATA_AXIS)
             for k, v in stats.items()
         }  # fmt: skip
+        ts = ts.replace(
+            replay=ts.replay.replace(
+                insert_pos=ts.replay.insert_pos[None], size=ts.replay.size[None]
+            ),
+            key=ts.key[None],
+        )
+        return ts, stats
+
+    def chunk(self, ts: TrainState, length: int) -> tuple[TrainState, dict]:
+        """`length` iterations on all devices (jit with `length` static)."""
+        specs = self.partition_specs()
+        run = jax.shard_map(
+            lambda t: self.local_chunk(t, length),
+            mesh=self.mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False,
+        )  # fmt: skip
+        return run(ts)
+
+    def first_shard(self, buffer: replay.ReplayState) -> replay.ReplayState:
+        """The replay block of the first device, as a plain buffer."""
+        cap = self.config.buffer_size // self.num_devices
+        return replay.ReplayState(
+            data=jax.tree.map(lambda x: x[:cap], buffer.data),
+            insert_pos=buffer.insert_pos[0],
+            size=buffer.size[0],
+        )
 
     # -- progress measures ---------------------------------------------------------------------
 
@@ -428,7 +502,7 @@ class Pretrainer:
         masks = space.subsets
         m = cfg.controllability_samples
         k_sample, k_goal = jax.random.split(key)
-        batch = replay.sample(ts.replay, k_sample, m)
+        batch = replay.sample(self.first_shard(ts.replay), k_sample, m)
         p = self.env.spec.proprio_size
         proprio, features = batch["obs"][:, :p], batch["goal_features"]
 
@@ -485,8 +559,17 @@ class Pretrainer:
         return {"success": success, "final_distance": per_space(final)}
 
 
-def make_pretrain(config: SkillPretrainConfig) -> Pretrainer:
+def make_pretrain(config: SkillPretrainConfig, devices=None) -> Pretrainer:
+    """The run's pure functions, data-parallel over `devices` (default: all local devices)."""
     config.validate()
+    devices = jax.local_devices() if devices is None else list(devices)
+    d = len(devices)
+    for name in ("num_envs", "batch_size", "buffer_size"):
+        if getattr(config, name) % d:
+            raise ValueError(
+                f"{name}={getattr(config, name)} must be divisible by the {d} devices it is "
+                f"split over (use CUDA_VISIBLE_DEVICES to choose fewer)"
+            )
     env = make_env(config)
     discount = config.discount if config.discount is not None else 1.0 - 1.0 / env.config.horizon
     matmul = None if config.matmul_dtype == "float32" else jnp.bfloat16
@@ -500,7 +583,9 @@ def make_pretrain(config: SkillPretrainConfig) -> Pretrainer:
         hidden=config.hidden,
         matmul_dtype=matmul,
     )
-    agent = sac_lib.make_sac(env.spec.observation_size, env.spec.action_size, sac_config)
+    agent = sac_lib.make_sac(
+        env.spec.observation_size, env.spec.action_size, sac_config, axis_name=DATA_AXIS
+    )
     return Pretrainer(
         config=config,
         env=env,
@@ -508,6 +593,7 @@ def make_pretrain(config: SkillPretrainConfig) -> Pretrainer:
         reach_net=SkipQ(config.hidden, matmul_dtype=matmul),
         reach_opt=optax.adam(config.reach_lr),
         discount=discount,
+        mesh=Mesh(np.array(devices), (DATA_AXIS,)),
     )
 
 
@@ -549,9 +635,9 @@ def pretrain(
         if diff:
             raise ValueError(f"--resume with a different configuration (fields {diff})")
         state = ckpt.restore(state)
-    # Committed to the device like the chunk's outputs: with the uncommitted arrays of `init`,
+    # Committed to the devices like the chunk's outputs: with the uncommitted arrays of `init`,
     # the second chunk call would see other argument signatures and compile the chunk again.
-    state = jax.device_put(state, jax.devices()[0])
+    state = jax.device_put(state, trainer.shardings(state))
     logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
 
     chunk = jax.jit(trainer.chunk, static_argnums=1, donate_argnums=0)
