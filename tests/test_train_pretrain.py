@@ -245,7 +245,7 @@ def test_resume_matches_uninterrupted_run(smoke, resumed):
     jax.tree.map(close, a.sac, b.sac)  # every SACState leaf: params, targets, optimizers, alpha
     jax.tree.map(close, a.reach, b.reach)
     jax.tree.map(close, a.replay, b.replay)  # contents, write position and size
-    assert int(b.replay.size) == 96
+    assert b.replay.size.tolist() == [96]  # one write pointer per device; one device here
     np.testing.assert_array_equal(a.key, b.key)
     jax.tree.map(close, a.envs, b.envs)
 

@@ -681,6 +681,7 @@ def pretrain(
     wall = time.perf_counter() - t_start
     if out is not None:
         ckpt.wait()
+        ckpt.close()
         export_skill(out / "skill", trainer, state.sac.actor_params)
         if last_eval is not None:
             (out / "final_evaluation.json").write_text(json.dumps({
