@@ -61,3 +61,13 @@ def write_json(name: str, payload: dict, out_dir: Path | None = None) -> Path:
     path = out_dir / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
     return path
+
+
+def write_rows(benchmark: str, facts: dict, rows: list[dict], args) -> Path:
+    """Writes the rows measured so far (called after each row, so a cut-off run keeps them).
+
+    `args` is the script's argparse namespace; its `name` and `out` choose the file.
+    """
+    payload = {"benchmark": benchmark, "device": facts, "rows": rows, "settings": vars(args)}
+    name = args.name or f"{benchmark}_{facts['platform']}"
+    return write_json(name, payload, args.out)

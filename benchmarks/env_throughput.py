@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_facts, time_compiled, write_json  # noqa: E402
+from common import device_facts, time_compiled, write_rows  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
 from hsdjax.envs import physics  # noqa: E402
@@ -116,10 +116,7 @@ def main(argv=None) -> None:
     for robot in args.robots:
         for n in args.envs:
             rows.append(bench(robot, n, args.steps, args.repeats, args.refresh_period))
-            payload = {"benchmark": "env_throughput", "device": facts, "rows": rows,
-                       "settings": vars(args)}  # fmt: skip
-            name = args.name or f"env_throughput_{facts['platform']}"
-            path = write_json(name, payload, args.out)
+            path = write_rows("env_throughput", facts, rows, args)
     print("wrote", path)
 
 

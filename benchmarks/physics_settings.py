@@ -28,7 +28,7 @@ import numpy as np
 from mujoco import mjx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_facts, time_compiled, write_json  # noqa: E402
+from common import device_facts, time_compiled, write_rows  # noqa: E402
 
 from hsdjax.envs import physics  # noqa: E402
 from hsdjax.robots import ROBOTS  # noqa: E402
@@ -249,11 +249,7 @@ def main(argv=None) -> None:
                          f"{row['stand_test_mjx']} (C ref {ref_stand})")  # fmt: skip
             rows.append(row)
             print(line, flush=True)
-            payload = {"benchmark": "physics_settings", "device": facts, "rows": rows,
-                       "settings": vars(args)}  # fmt: skip
-            path = write_json(
-                args.name or f"physics_settings_{facts['platform']}", payload, args.out
-            )
+            path = write_rows("physics_settings", facts, rows, args)
     print("wrote", path)
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_facts, write_json  # noqa: E402
+from common import device_facts, write_rows  # noqa: E402
 
 from hsdjax.train.pretrain import make_pretrain, preset  # noqa: E402
 
@@ -82,10 +82,7 @@ def main(argv=None) -> None:
         parts = run.split(":")
         overrides = {"matmul_dtype": parts[2]} if len(parts) > 2 else {}
         rows.append(bench(parts[0], parts[1], args.iterations, overrides))
-        payload = {"benchmark": "pretrain_throughput", "device": facts, "rows": rows,
-                   "settings": vars(args)}  # fmt: skip
-        name = args.name or f"pretrain_throughput_{facts['platform']}"
-        path = write_json(name, payload, args.out)
+        path = write_rows("pretrain_throughput", facts, rows, args)
     print("wrote", path)
 
 
