@@ -178,6 +178,13 @@ class SAC:
     def _mean(self, tree: PyTree) -> PyTree:
         return tree if self.axis_name is None else jax.lax.pmean(tree, self.axis_name)
 
+    def gradient_step(self, objective, params: PyTree, optimizer, opt_state):
+        """One optimizer step on ``objective(params) -> (loss, aux)``, gradients averaged over
+        the data-parallel axis; returns (params, opt_state, loss, aux)."""
+        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
+        updates, opt_state = optimizer.update(self._mean(grads), opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, aux
+
     def init(self, key: Array) -> SACState:
         """Fresh parameters; the target critic starts as a copy of the online critic."""
         k_actor, k_critic = jax.random.split(key)
@@ -228,14 +235,9 @@ class SAC:
             q = self.critic.apply(params, obs, action)
             return critic_loss(q, target), q
 
-        (c_loss, q), c_grads = jax.value_and_grad(critic_objective, has_aux=True)(
-            state.critic_params
+        critic_params, critic_opt_state, c_loss, q = self.gradient_step(
+            critic_objective, state.critic_params, self.critic_optimizer, state.critic_opt_state
         )
-        c_grads = self._mean(c_grads)
-        c_updates, critic_opt_state = self.critic_optimizer.update(
-            c_grads, state.critic_opt_state, state.critic_params
-        )
-        critic_params = optax.apply_updates(state.critic_params, c_updates)
 
         def actor_objective(params: PyTree) -> tuple[Array, Array]:
             mean, log_std = self.actor.apply(params, obs)
@@ -243,20 +245,16 @@ class SAC:
             q_pi = self.critic.apply(critic_params, obs, pi_action)
             return actor_loss(alpha, log_prob, q_pi), log_prob
 
-        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_objective, has_aux=True)(
-            state.actor_params
+        actor_params, actor_opt_state, a_loss, log_prob = self.gradient_step(
+            actor_objective, state.actor_params, self.actor_optimizer, state.actor_opt_state
         )
-        a_grads = self._mean(a_grads)
-        a_updates, actor_opt_state = self.actor_optimizer.update(
-            a_grads, state.actor_opt_state, state.actor_params
-        )
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
 
-        t_grad = self._mean(jax.grad(alpha_loss)(state.log_alpha, log_prob, self.target_entropy))
-        t_updates, alpha_opt_state = self.alpha_optimizer.update(
-            t_grad, state.alpha_opt_state, state.log_alpha
+        def temperature_objective(log_alpha: Array) -> tuple[Array, None]:
+            return alpha_loss(log_alpha, log_prob, self.target_entropy), None
+
+        log_alpha, alpha_opt_state, _, _ = self.gradient_step(
+            temperature_objective, state.log_alpha, self.alpha_optimizer, state.alpha_opt_state
         )
-        log_alpha = optax.apply_updates(state.log_alpha, t_updates)
 
         new_state = SACState(
             actor_params=actor_params,

@@ -414,12 +414,11 @@ class Pretrainer:
 
         def loss_fn(params):
             r = self.reach_net.apply(params, batch["obs"], batch["action"])
-            return jnp.mean(jnp.square(r - target))
+            return jnp.mean(jnp.square(r - target)), None
 
-        loss, grads = jax.value_and_grad(loss_fn)(reach.params)
-        grads = self.sac._mean(grads)  # data-parallel average, as for the SAC networks
-        updates, opt_state = self.reach_opt.update(grads, reach.opt_state, reach.params)
-        params = optax.apply_updates(reach.params, updates)
+        params, opt_state, loss, _ = self.sac.gradient_step(
+            loss_fn, reach.params, self.reach_opt, reach.opt_state
+        )
         target_params = sac_lib.polyak_update(reach.target_params, params, self.config.tau)
         return ReachState(params, target_params, opt_state), loss
 
