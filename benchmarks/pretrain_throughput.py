@@ -39,6 +39,7 @@ def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
     run_s = time.perf_counter() - t0
     per_iter = run_s / iterations
     mem = jax.devices()[0].memory_stats() or {}
+    replay_bytes = sum(x.nbytes for x in jax.tree.leaves(state.replay.data))
     row = {
         "robot": robot,
         "preset": name,
@@ -56,6 +57,10 @@ def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
         "preset_iterations": config.iterations,
         "projected_wall_clock_min": round(per_iter * config.iterations / 60, 1),
         "peak_device_bytes": mem.get("peak_bytes_in_use"),
+        "storage_dtype": config.storage_dtype,
+        "replay_capacity": config.buffer_size,
+        "replay_bytes": replay_bytes,  # measured: nbytes of the allocated buffer arrays
+        "replay_bytes_per_transition": round(replay_bytes / config.buffer_size, 1),
         "losses_finite": bool(all(jax.numpy.isfinite(v) for v in jax.tree.leaves(stats))),
     }
     print(
@@ -71,7 +76,8 @@ def main(argv=None) -> None:
     gpu = jax.devices()[0].platform == "gpu"
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     default = ["walker:paper_parallel", "walker:fast"] if gpu else ["walker:smoke"]
-    p.add_argument("--runs", nargs="+", default=default, help="robot:preset[:matmul_dtype]")
+    p.add_argument("--runs", nargs="+", default=default,
+                   help="robot:preset[:matmul_dtype[:storage_dtype]]")  # fmt: skip
     p.add_argument("--iterations", type=int, default=100 if gpu else 2)
     p.add_argument("--out", default=None)
     p.add_argument("--name", default=None)
@@ -80,7 +86,7 @@ def main(argv=None) -> None:
     rows = []
     for run in args.runs:
         parts = run.split(":")
-        overrides = {"matmul_dtype": parts[2]} if len(parts) > 2 else {}
+        overrides = dict(zip(("matmul_dtype", "storage_dtype"), parts[2:], strict=False))
         rows.append(bench(parts[0], parts[1], args.iterations, overrides))
         path = write_rows("pretrain_throughput", facts, rows, args)
     print("wrote", path)
