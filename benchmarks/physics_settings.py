@@ -87,7 +87,7 @@ def initial_states(robot, n: int, seed: int = 0):
 
 
 def c_rollout(m, qpos, qvel, actions, substeps):
-    """MuJoCo C: goal features after each control step, and first fall step, per state."""
+    """MuJoCo C: qpos of each state after its action sequence (one control step per action)."""
     d = mujoco.MjData(m)
     out = []
     for i in range(qpos.shape[0]):
@@ -122,7 +122,7 @@ def mjx_rollout(m, qpos, qvel, actions, substeps):
             d = template.replace(qpos=q, qvel=v)
 
             def body(d, a):
-                return physics.physics_substeps(mx, d, a, substeps)[0], d.qpos[0]
+                return physics.physics_substeps(mx, d, a, substeps)[0], None
 
             d, _ = jax.lax.scan(body, d, acts)
             return d.qpos
