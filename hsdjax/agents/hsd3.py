@@ -1,0 +1,691 @@
+"""The HSD-3 high-level agent (Algorithm 2): networks and pure SAC updates for the factorized
+action (F, g) of a goal-space index F and a goal g in that space (appendix D.1, spec 5.1).
+
+No environment and no training loop here: the loop (option bookkeeping, DynE-style dense rewards,
+translation of (F, g) for the low-level policy) builds ``HSD3Batch`` batches and calls
+``HSD3.update``.
+
+Networks (spec 4), all D2RL ``SkipMLP`` trunks of ``hidden`` units:
+- ``TaskPolicy`` pi_f(F|s): logits over the N goal spaces (N = 31 subsets).
+- ``SubgoalPolicy`` pi_g(g|s, F): one tanh-Gaussian head per goal space, N x n outputs (n =
+  ``goal_space.dim``), log-std clipped to [-5, 2]. It does not take F as input; the head of F is
+  selected. Coordinates outside F's feature mask are set to exactly 0 and excluded from log-probs.
+- ``SubsetGoalCritic`` Q_k(s, F, g, time), k = 1, 2 (``TwinQ``): the input is
+  concat[obs, one_hot(F) (x) g (N*n numbers: one input channel per goal space), one_hot(F), time].
+  ``time`` is the step index within the current option (DynE-style dense updates); the critic sees
+  the batch's ``time`` in its regression, and time = 0 wherever a new high-level action is being
+  chosen (the target at s', the actor loss), as in the published code. Policies get no time input
+  (the published ones get a constant 0, the same function).
+
+Losses (B = batch, p_F = pi_f(F|s), H = entropy of pi_f, one reparameterized g^F ~ pi_g(.|s, F) per
+head, lp_F = log pi_g(g^F|s, F) / |F| = the MEAN of the per-dimension tanh-Gaussian log-probs over
+F's active dimensions; alpha_c (N,) and alpha_d are the continuous / discrete temperatures):
+- V(s') = sum_F p_F(s') [min_k Qtarg_k(s', F, g^F, 0) - alpha_c[F] lp_F(s')]
+          + alpha_d (H(s') - log N)
+  y = reward + discount * (1 - terminal) * V(s'), with ``discount`` the per-transition bootstrap
+  factor (gamma^(k+1) for dense updates; the plain gamma for one-transition-per-option updates).
+- critic:  sum_k mean_B (Q_k(s, F, g, time) - y)^2  (``sac.critic_loss``).
+- actor:   mean_B { sum_F p_F [alpha_c[F] lp_F - min_k Q_k(s, F, g^F, 0)] - alpha_d (H - log N) },
+  differentiated w.r.t. both policies (exact expectation over F, reparameterized g^F).
+- alpha_c: -mean_B sum_F p_F alpha_c[F] (lp_F + target_c),  target_c = -target_entropy_factor_c.
+- alpha_d:  alpha_d (mean_B H - target_d),                   target_d = target_entropy_factor_d
+  * log N.
+  Temperatures are stored as log alpha and optimized with Adam; the losses are written in alpha
+  itself, as in the spec (5.1) and the published code (``sac.alpha_loss`` uses log alpha instead:
+  the gradient w.r.t. log alpha has the same sign, scaled by alpha). Everything but the temperature
+  is gradient-stopped in the temperature losses.
+
+Where the sources differ, and what is done here:
+- Continuous target entropy. Table 5 gives H^g = -1; the spec says "-1 per active dimension". As
+  lp_F is already normalized by |F| (a per-dimension log-prob), a target of -1 per active dimension
+  on the summed log-prob (-|F|) is the constant -1 on lp_F, so both agree: target_c =
+  -target_entropy_factor_c for every goal space (the published code does exactly this).
+- Discrete entropy term. D.1 derives V with + alpha H(pi_f) and then subtracts the uniform
+  policy's entropy log N "to ensure negative signage"; the spec's alpha_d (H - log N) is the same
+  thing. Appendix and spec agree; this sign and normalization are used in V and in the actor loss.
+- D.1 writes beta^F / |F| log pi_g(g|s, F) with the summed log-prob; here alpha_c[F] * lp_F with
+  the averaged one, the same number. D.1 has an expectation over g; one sample per head is used.
+- Learning rates. Table 5 lists lambda_Q 1e-3, lambda_f 3e-3 (Walker), lambda_g 3e-3 and 1e-3 for
+  both temperatures; the published Walker config (spec 5.1) uses 1e-4 (Q), 3e-4 (pi_f), 3e-4
+  (pi_g) and 1e-4 (temperatures). The defaults follow the published config.
+
+Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = polyak 0.995), as in
+``sac.py``. ``terminal = 1`` means: do not bootstrap (the training loop sets it when the option's
+reward window ended in a real terminal state).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import linen as nn
+from flax import struct
+
+from hsdjax import replay
+from hsdjax.agents.sac import critic_loss, polyak_update
+from hsdjax.goal_spaces import GoalSpace
+from hsdjax.nets import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    Dense,
+    SkipMLP,
+    TwinQ,
+    check_matmul_dtype,
+    deterministic_action,
+    sample_tanh_gaussian,
+)
+
+Array = jax.Array
+PyTree = Any
+
+BATCH_KEYS = (
+    "obs",
+    "action_subset",
+    "action_goal",
+    "reward",
+    "discount",
+    "terminal",
+    "next_obs",
+    "time",
+)
+
+
+def _static(default: Any) -> Any:
+    return struct.field(pytree_node=False, default=default)
+
+
+@struct.dataclass
+class HSD3Config:
+    """HSD-3 high-level hyper-parameters (frozen, static under jit); Walker defaults (spec 5.1)."""
+
+    hidden: int = _static(256)
+    depth: int = _static(4)
+    discount: float = _static(0.99)  # gamma: the training loop's bootstrap factors are powers of it
+    tau: float = _static(0.005)  # target <- (1 - tau) target + tau online
+    task_lr: float = _static(3e-4)  # pi_f (goal-space choice); Humanoid: 1e-4
+    subgoal_lr: float = _static(3e-4)  # pi_g (goal in the chosen space)
+    critic_lr: float = _static(1e-4)
+    alpha_lr: float = _static(1e-4)  # Adam for both alpha_d and alpha_c
+    init_alpha_d: float = _static(1.0)
+    init_alpha_c: float = _static(1.0)  # every entry of the per-goal-space vector
+    target_entropy_factor_d: float = _static(0.5)  # target_d = factor * log N
+    target_entropy_factor_c: float = _static(1.0)  # target_c = -factor (per active dimension)
+    matmul_dtype: Any = _static(None)  # None/float32, or jnp.bfloat16 for bf16 matmuls
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "depth"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if not (isinstance(self.discount, int | float) and 0.0 <= self.discount <= 1.0):
+            raise ValueError(f"discount must be in [0, 1], got {self.discount!r}")
+        if not (isinstance(self.tau, int | float) and 0.0 < self.tau <= 1.0):
+            raise ValueError(f"tau must be in (0, 1], got {self.tau!r}")
+        for name in (
+            "task_lr",
+            "subgoal_lr",
+            "critic_lr",
+            "alpha_lr",
+            "init_alpha_d",
+            "init_alpha_c",
+        ):
+            self._check_positive(name)
+        if not (
+            isinstance(self.target_entropy_factor_d, int | float)
+            and 0.0 <= self.target_entropy_factor_d <= 1.0
+        ):
+            raise ValueError(
+                "target_entropy_factor_d must be in [0, 1] (the discrete entropy is at most "
+                f"log N), got {self.target_entropy_factor_d!r}"
+            )
+        if not (
+            isinstance(self.target_entropy_factor_c, int | float)
+            and math.isfinite(self.target_entropy_factor_c)
+        ):
+            raise ValueError(
+                f"target_entropy_factor_c must be a finite number, got "
+                f"{self.target_entropy_factor_c!r}"
+            )
+        check_matmul_dtype(self.matmul_dtype)
+
+    def _check_positive(self, name: str) -> None:
+        value = getattr(self, name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite positive number, got {value!r}")
+
+
+@struct.dataclass
+class HSD3Batch:
+    """A batch of high-level transitions (leading axis B on every field).
+
+    obs / next_obs: (B, obs_size) high-level observations (task features + robot observation).
+    action_subset: (B,) int, the goal-space index F. action_goal: (B, n), the goal in [-1, 1]^n
+    (coordinates outside F are ignored: they are masked again before entering the critic).
+    reward: (B,), the (possibly discounted-sum) reward. discount: (B,), the bootstrap factor.
+    terminal: (B,), 1 = do not bootstrap. time: (B,), the in-option step index of ``obs``.
+    """
+
+    obs: Array
+    action_subset: Array
+    action_goal: Array
+    reward: Array
+    discount: Array
+    terminal: Array
+    next_obs: Array
+    time: Array
+
+
+@struct.dataclass
+class HSD3State:
+    """Everything that changes during training (a pytree: scan/jit/checkpoint friendly).
+
+    ``policy_params`` is ``{"task": pi_f params, "subgoal": pi_g params}`` (what ``act`` takes).
+    """
+
+    policy_params: PyTree
+    critic_params: PyTree
+    target_critic_params: PyTree
+    log_alpha_d: Array  # ()
+    log_alpha_c: Array  # (N,)
+    policy_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    step: Array
+
+
+# ------------------------------------------------------------------------------------------------
+# Networks
+
+
+class TaskPolicy(nn.Module):
+    """pi_f: SkipMLP trunk -> logits over the ``num_subsets`` goal spaces."""
+
+    num_subsets: int
+    hidden: int
+    depth: int = 4
+    matmul_dtype: Any = None
+
+    @nn.compact
+    def __call__(self, obs: Array) -> Array:
+        h = SkipMLP(self.hidden, self.depth, self.matmul_dtype, name="trunk")(obs)
+        return Dense(self.num_subsets, self.matmul_dtype, name="logits")(h)
+
+
+class SubgoalPolicy(nn.Module):
+    """pi_g: SkipMLP trunk -> per-head pre-tanh (mean, log_std), each (..., N, n), log_std clipped.
+
+    Masking to each head's subset is done by ``sample_subgoals`` / ``HSD3.act``.
+    """
+
+    num_subsets: int
+    goal_dim: int
+    hidden: int
+    depth: int = 4
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
+    matmul_dtype: Any = None
+
+    @nn.compact
+    def __call__(self, obs: Array) -> tuple[Array, Array]:
+        h = SkipMLP(self.hidden, self.depth, self.matmul_dtype, name="trunk")(obs)
+        shape = (*h.shape[:-1], self.num_subsets, self.goal_dim)
+        size = self.num_subsets * self.goal_dim
+        mean = Dense(size, self.matmul_dtype, name="mean")(h).reshape(shape)
+        log_std = Dense(size, self.matmul_dtype, name="log_std")(h).reshape(shape)
+        return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
+
+
+def critic_action_input(subset_onehot: Array, goal: Array, time: Array) -> Array:
+    """The critic's action features concat[one_hot (x) goal, one_hot, time].
+
+    subset_onehot (..., N), goal (..., n), time (...) -> (..., N*n + N + 1); the outer product puts
+    the goal into the chosen goal space's own channel of n numbers, all other channels are 0.
+    """
+    expanded = subset_onehot[..., :, None] * goal[..., None, :]
+    expanded = expanded.reshape(*expanded.shape[:-2], -1)
+    time = jnp.asarray(time, jnp.float32)[..., None]
+    return jnp.concatenate([expanded, subset_onehot, time], axis=-1)
+
+
+class SubsetGoalCritic(nn.Module):
+    """Twin Q(s, F, g, time) -> (num_critics, ...) on ``critic_action_input`` (``TwinQ``)."""
+
+    hidden: int
+    depth: int = 4
+    matmul_dtype: Any = None
+    num_critics: int = 2
+
+    @nn.compact
+    def __call__(self, obs: Array, subset_onehot: Array, goal: Array, time: Array) -> Array:
+        action = critic_action_input(subset_onehot, goal, time)
+        obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))
+        critic = TwinQ(self.hidden, self.depth, self.matmul_dtype, self.num_critics, name="twin")
+        return critic(obs, action)
+
+
+# ------------------------------------------------------------------------------------------------
+# Pure pieces: distributions and the loss math on plain arrays
+
+
+def masked_mean_log_prob(per_dim_log_prob: Array, mask: Array) -> Array:
+    """sum over F's active dims of the per-dim log-probs / |F|; (..., N, n), (N, n) -> (..., N).
+
+    ``jnp.where`` (not a product) drops masked dims, so even a non-finite value there cannot leak.
+    """
+    active = mask > 0
+    total = jnp.sum(jnp.where(active, per_dim_log_prob, 0.0), axis=-1)
+    return total / jnp.maximum(jnp.sum(active, axis=-1), 1).astype(jnp.float32)
+
+
+def sample_subgoals(key: Array, mean: Array, log_std: Array, masks: Array) -> tuple[Array, Array]:
+    """One reparameterized goal per head: (goals (..., N, n) masked to 0, lp (..., N)).
+
+    lp is the per-dimension tanh-Gaussian log-prob averaged over each head's active dims
+    (``masked_mean_log_prob``). ``masks`` is ``goal_space.subsets`` (N, n).
+    """
+    # A trailing axis of size 1 makes sample_tanh_gaussian's sum over the last axis a no-op, so it
+    # returns per-dimension log-probs (tanh Jacobian included).
+    goal, per_dim = sample_tanh_gaussian(key, mean[..., None], log_std[..., None])
+    goal = jnp.where(masks > 0, goal[..., 0], 0.0)
+    return goal, masked_mean_log_prob(per_dim, masks)
+
+
+def categorical_entropy(logits: Array) -> Array:
+    """H = -sum_F p_F log p_F over the last axis, from logits (finite for any finite logits)."""
+    log_p = jax.nn.log_softmax(logits, axis=-1)
+    return -jnp.sum(jnp.exp(log_p) * log_p, axis=-1)
+
+
+def soft_value(
+    logits: Array, q: Array, log_prob_c: Array, alpha_c: Array, alpha_d: Array | float
+) -> Array:
+    """V = sum_F p_F (min_k q_k[F] - alpha_c[F] lp_F) + alpha_d (H - log N), shape (B,).
+
+    logits (B, N); q (num_critics, B, N); log_prob_c (B, N); alpha_c (N,); alpha_d scalar.
+    """
+    n = logits.shape[-1]
+    probs = jax.nn.softmax(logits, axis=-1)
+    per_subset = jnp.min(q, axis=0) - alpha_c * log_prob_c
+    entropy = categorical_entropy(logits)
+    return jnp.sum(probs * per_subset, axis=-1) + alpha_d * (entropy - math.log(n))
+
+
+def critic_target(
+    reward: Array,
+    discount: Array,
+    terminal: Array,
+    next_logits: Array,
+    next_q: Array,
+    next_log_prob_c: Array,
+    alpha_c: Array,
+    alpha_d: Array | float,
+) -> Array:
+    """y = reward + discount (1 - terminal) V(s') with ``soft_value``; gradient-stopped, (B,)."""
+    not_done = 1.0 - terminal.astype(jnp.float32)
+    value = soft_value(next_logits, next_q, next_log_prob_c, alpha_c, alpha_d)
+    return jax.lax.stop_gradient(reward + discount * not_done * value)
+
+
+def actor_loss(
+    logits: Array, q: Array, log_prob_c: Array, alpha_c: Array, alpha_d: Array | float
+) -> Array:
+    """mean_B [sum_F p_F (alpha_c[F] lp_F - min_k q_k[F]) - alpha_d (H - log N)] = -mean_B V.
+
+    Shapes as in ``soft_value``; the temperatures are constants here.
+    """
+    alpha_c = jax.lax.stop_gradient(alpha_c)
+    alpha_d = jax.lax.stop_gradient(alpha_d)
+    return -jnp.mean(soft_value(logits, q, log_prob_c, alpha_c, alpha_d))
+
+
+def alpha_c_loss(log_alpha_c: Array, probs: Array, log_prob_c: Array, target_c: float) -> Array:
+    """-mean_B sum_F p_F alpha_c[F] (lp_F + target_c); only log_alpha_c (N,) gets gradients.
+
+    ``target_c`` is the target per-dimension entropy (-1). An entropy -lp_F above it makes
+    (lp_F + target_c) negative: the loss then grows with alpha_c[F], so gradient descent lowers it
+    (and raises it in the opposite case).
+    """
+    weight = jax.lax.stop_gradient(probs * (log_prob_c + target_c))
+    return -jnp.mean(jnp.sum(jnp.exp(log_alpha_c) * weight, axis=-1))
+
+
+def alpha_d_loss(log_alpha_d: Array, entropy: Array, target_d: float) -> Array:
+    """alpha_d (mean_B H - target_d): lowers alpha_d when the entropy is above its target."""
+    return jnp.exp(log_alpha_d) * jax.lax.stop_gradient(jnp.mean(entropy) - target_d)
+
+
+def as_batch(batch: Any) -> HSD3Batch:
+    """An ``HSD3Batch`` from itself or a mapping with ``BATCH_KEYS``; checks the (B,) fields."""
+    if isinstance(batch, HSD3Batch):
+        fields = {k: getattr(batch, k) for k in BATCH_KEYS}
+    elif isinstance(batch, Mapping):
+        missing = [k for k in BATCH_KEYS if k not in batch]
+        if missing:
+            raise ValueError(f"batch needs fields {BATCH_KEYS}; missing {missing}")
+        fields = {k: batch[k] for k in BATCH_KEYS}
+    else:
+        raise ValueError(f"batch must be an HSD3Batch or a mapping, got {type(batch).__name__}")
+    b = fields["obs"].shape[0]
+    for name in ("action_subset", "reward", "discount", "terminal", "time"):
+        if fields[name].shape != (b,):
+            raise ValueError(f"batch {name} must have shape ({b},), got {fields[name].shape}")
+    return HSD3Batch(**fields)
+
+
+# ------------------------------------------------------------------------------------------------
+# The agent
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HSD3:
+    """HSD-3 high-level networks, optimizers and update functions; state lives in ``HSD3State``."""
+
+    config: HSD3Config
+    obs_size: int
+    masks: Array  # (N, n) 0/1 feature masks of the goal spaces (goal_space.subsets)
+    target_entropy_d: float
+    target_entropy_c: float
+    task_policy: nn.Module
+    subgoal_policy: nn.Module
+    critic: nn.Module
+    policy_optimizer: optax.GradientTransformation
+    critic_optimizer: optax.GradientTransformation
+    alpha_optimizer: optax.GradientTransformation
+    # Data parallelism: inside shard_map/pmap over this axis, gradients (and metrics) are averaged
+    # across devices, so every device applies the same update to its replicated parameters.
+    axis_name: str | None = None
+
+    @property
+    def num_subsets(self) -> int:
+        return int(self.masks.shape[0])
+
+    @property
+    def goal_dim(self) -> int:
+        return int(self.masks.shape[1])
+
+    def _mean(self, tree: PyTree) -> PyTree:
+        return tree if self.axis_name is None else jax.lax.pmean(tree, self.axis_name)
+
+    def gradient_step(self, objective, params: PyTree, optimizer, opt_state):
+        """One optimizer step on ``objective(params) -> (loss, aux)``, gradients averaged over
+        the data-parallel axis; returns (params, opt_state, loss, aux)."""
+        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
+        updates, opt_state = optimizer.update(self._mean(grads), opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, aux
+
+    def init(self, key: Array) -> HSD3State:
+        """Fresh parameters; the target critic starts as a copy of the online critic."""
+        k_task, k_goal, k_critic = jax.random.split(key, 3)
+        obs = jnp.zeros((1, self.obs_size), jnp.float32)
+        policy_params = {
+            "task": self.task_policy.init(k_task, obs),
+            "subgoal": self.subgoal_policy.init(k_goal, obs),
+        }
+        critic_params = self.critic.init(
+            k_critic,
+            obs,
+            jnp.zeros((1, self.num_subsets), jnp.float32),
+            jnp.zeros((1, self.goal_dim), jnp.float32),
+            jnp.zeros((1,), jnp.float32),
+        )
+        log_alpha_d = jnp.asarray(math.log(self.config.init_alpha_d), jnp.float32)
+        log_alpha_c = jnp.full((self.num_subsets,), math.log(self.config.init_alpha_c), jnp.float32)
+        return HSD3State(
+            policy_params=policy_params,
+            critic_params=critic_params,
+            target_critic_params=jax.tree.map(jnp.array, critic_params),
+            log_alpha_d=log_alpha_d,
+            log_alpha_c=log_alpha_c,
+            policy_opt_state=self.policy_optimizer.init(policy_params),
+            critic_opt_state=self.critic_optimizer.init(critic_params),
+            alpha_opt_state=self.alpha_optimizer.init({"d": log_alpha_d, "c": log_alpha_c}),
+            step=jnp.zeros((), jnp.int32),
+        )
+
+    # -- acting ----------------------------------------------------------------------------------
+
+    def act(
+        self, policy_params: PyTree, obs: Array, key: Array, deterministic: bool | Array = False
+    ) -> tuple[Array, Array]:
+        """(subset F int32 (...,), goal (..., n) in [-1, 1], 0 outside F) for obs (..., obs_size).
+
+        Sampled: F ~ pi_f, g ~ head F of pi_g. Deterministic: argmax logits and tanh(mean) of that
+        head (the published evaluation policy).
+        """
+        k_subset, k_goal = jax.random.split(key)
+        logits = self.task_policy.apply(policy_params["task"], obs)
+        mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
+        sampled_goals, _ = sample_subgoals(k_goal, mean, log_std, self.masks)
+        mean_goals = jnp.where(self.masks > 0, deterministic_action(mean), 0.0)
+        subset = jnp.where(
+            deterministic,
+            jnp.argmax(logits, axis=-1),
+            jax.random.categorical(k_subset, logits, axis=-1),
+        ).astype(jnp.int32)
+        goals = jnp.where(deterministic, mean_goals, sampled_goals)
+        goal = jnp.take_along_axis(goals, subset[..., None, None], axis=-2)[..., 0, :]
+        return subset, goal
+
+    def random_action(self, key: Array, batch_shape: tuple[int, ...] = ()) -> tuple[Array, Array]:
+        """Warm-up action: F uniform over the N goal spaces, g ~ U[-1, 1]^n masked to F."""
+        k_subset, k_goal = jax.random.split(key)
+        subset = jax.random.randint(k_subset, batch_shape, 0, self.num_subsets, jnp.int32)
+        goal = jax.random.uniform(k_goal, (*batch_shape, self.goal_dim), minval=-1.0, maxval=1.0)
+        return subset, jnp.where(self.masks[subset] > 0, goal, 0.0)
+
+    # -- losses ----------------------------------------------------------------------------------
+
+    def _all_subsets(self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array):
+        """pi_f logits (B, N), per-head goals/log-probs (B, N, n)/(B, N) and Q (K, B, N) at time 0
+        for every goal space F (the full expectation over the discrete choice)."""
+        logits = self.task_policy.apply(policy_params["task"], obs)
+        mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
+        goals, log_prob_c = sample_subgoals(key, mean, log_std, self.masks)
+        onehots = jnp.eye(self.num_subsets, dtype=jnp.float32)
+        q = self.critic.apply(
+            critic_params,
+            obs[..., None, :],
+            jnp.broadcast_to(onehots, (*obs.shape[:-1], *onehots.shape)),
+            goals,
+            jnp.zeros(goals.shape[:-1], jnp.float32),
+        )
+        return logits, goals, log_prob_c, q
+
+    def td_target(self, state: HSD3State, batch: Any, key: Array) -> Array:
+        """Critic target y (B,) with g^F ~ pi_g(s') drawn with ``key`` and the target critic."""
+        batch = as_batch(batch)
+        logits, _, log_prob_c, q = self._all_subsets(
+            state.policy_params, state.target_critic_params, batch.next_obs, key
+        )
+        return critic_target(
+            batch.reward.astype(jnp.float32),
+            batch.discount.astype(jnp.float32),
+            batch.terminal,
+            logits,
+            q,
+            log_prob_c,
+            jnp.exp(state.log_alpha_c),
+            jnp.exp(state.log_alpha_d),
+        )
+
+    def update(
+        self, state: HSD3State, batch: Any, key: Array
+    ) -> tuple[HSD3State, dict[str, Array]]:
+        """One gradient step each: critic, then both policies (against the new critic), then the
+        temperatures (on the pre-update policies' probabilities), then Polyak.
+
+        ``key`` is split into (g' sampling for the target, g sampling for the actor loss).
+        """
+        batch = as_batch(batch)
+        k_target, k_actor = jax.random.split(key)
+        alpha_c = jnp.exp(state.log_alpha_c)
+        alpha_d = jnp.exp(state.log_alpha_d)
+        target = self.td_target(state, batch, k_target)
+        onehot = jax.nn.one_hot(batch.action_subset, self.num_subsets, dtype=jnp.float32)
+        goal = jnp.where(self.masks[batch.action_subset] > 0, batch.action_goal, 0.0)
+
+        def critic_objective(params: PyTree) -> tuple[Array, Array]:
+            q = self.critic.apply(params, batch.obs, onehot, goal, batch.time)
+            return critic_loss(q, target), q
+
+        critic_params, critic_opt_state, c_loss, q = self.gradient_step(
+            critic_objective, state.critic_params, self.critic_optimizer, state.critic_opt_state
+        )
+
+        def actor_objective(params: PyTree) -> tuple[Array, tuple[Array, Array]]:
+            logits, _, log_prob_c, q_pi = self._all_subsets(
+                params, critic_params, batch.obs, k_actor
+            )
+            return actor_loss(logits, q_pi, log_prob_c, alpha_c, alpha_d), (logits, log_prob_c)
+
+        policy_params, policy_opt_state, a_loss, (logits, log_prob_c) = self.gradient_step(
+            actor_objective, state.policy_params, self.policy_optimizer, state.policy_opt_state
+        )
+        probs = jax.nn.softmax(logits, axis=-1)
+        entropy_d = categorical_entropy(logits)
+
+        def temperature_objective(log_alpha: dict[str, Array]) -> tuple[Array, tuple]:
+            loss_c = alpha_c_loss(log_alpha["c"], probs, log_prob_c, self.target_entropy_c)
+            loss_d = alpha_d_loss(log_alpha["d"], entropy_d, self.target_entropy_d)
+            return loss_c + loss_d, (loss_c, loss_d)
+
+        log_alpha, alpha_opt_state, _, (loss_c, loss_d) = self.gradient_step(
+            temperature_objective,
+            {"d": state.log_alpha_d, "c": state.log_alpha_c},
+            self.alpha_optimizer,
+            state.alpha_opt_state,
+        )
+
+        new_state = HSD3State(
+            policy_params=policy_params,
+            critic_params=critic_params,
+            target_critic_params=polyak_update(
+                state.target_critic_params, critic_params, self.config.tau
+            ),
+            log_alpha_d=log_alpha["d"],
+            log_alpha_c=log_alpha["c"],
+            policy_opt_state=policy_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            step=state.step + 1,
+        )
+        metrics = self._mean(
+            {
+                "critic_loss": c_loss,
+                "actor_loss": a_loss,
+                "alpha_c_loss": loss_c,
+                "alpha_d_loss": loss_d,
+                "alpha_d": alpha_d,
+                "alpha_c_mean": jnp.mean(alpha_c),
+                "entropy_d": jnp.mean(entropy_d),
+                # Per-dimension continuous entropy estimate, weighted by pi_f and over all heads.
+                "entropy_c": -jnp.mean(jnp.sum(probs * log_prob_c, axis=-1)),
+                "entropy_c_all_heads": -jnp.mean(log_prob_c),
+                "q_mean": jnp.mean(q),
+                "target_mean": jnp.mean(target),
+            }
+        )
+        return new_state, metrics
+
+    def scan_update(
+        self, state: HSD3State, batches: Any, key: Array
+    ) -> tuple[HSD3State, dict[str, Array]]:
+        """``update`` over a stacked batch (leading axis k = number of steps) in one ``lax.scan``;
+        returns the metrics averaged over the k steps."""
+        batches = jax.tree.map(jnp.asarray, batches)
+        num = jax.tree.leaves(batches)[0].shape[0]
+
+        def step(carry: HSD3State, xs: tuple[Any, Array]) -> tuple[HSD3State, dict[str, Array]]:
+            batch, k = xs
+            return self.update(carry, batch, k)
+
+        state, metrics = jax.lax.scan(step, state, (batches, jax.random.split(key, num)))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    def multi_update(
+        self,
+        state: HSD3State,
+        replay_state: replay.ReplayState,
+        key: Array,
+        num_updates: int,
+        batch_size: int,
+    ) -> tuple[HSD3State, dict[str, Array]]:
+        """``num_updates`` steps in one ``lax.scan``, each on a fresh uniform replay sample of
+        ``HSD3Batch`` (or ``BATCH_KEYS`` dict) transitions; metrics averaged over the steps.
+
+        ``num_updates`` and ``batch_size`` are static (jit with ``static_argnames``).
+        """
+        if isinstance(num_updates, bool) or not isinstance(num_updates, int) or num_updates < 1:
+            raise ValueError(f"num_updates must be a positive int, got {num_updates!r}")
+
+        def step(carry: HSD3State, k: Array) -> tuple[HSD3State, dict[str, Array]]:
+            k_sample, k_update = jax.random.split(k)
+            batch = replay.sample(replay_state, k_sample, batch_size)
+            return self.update(carry, batch, k_update)
+
+        state, metrics = jax.lax.scan(step, state, jax.random.split(key, num_updates))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+
+def _policy_labels(params: PyTree) -> PyTree:
+    return {name: jax.tree.map(lambda _, n=name: n, sub) for name, sub in params.items()}
+
+
+def make_hsd3(
+    obs_size: int,
+    goal_space: GoalSpace,
+    config: HSD3Config | None = None,
+    axis_name: str | None = None,
+) -> HSD3:
+    """Build the HSD-3 high level for ``obs_size`` observations over ``goal_space.subsets``."""
+    config = HSD3Config() if config is None else config
+    if isinstance(obs_size, bool) or not isinstance(obs_size, int) or obs_size < 1:
+        raise ValueError(f"obs_size must be a positive int, got {obs_size!r}")
+    masks = jnp.asarray(goal_space.subsets, jnp.float32)
+    if masks.ndim != 2 or masks.shape[0] < 1 or masks.shape[1] != goal_space.dim:
+        raise ValueError(
+            f"goal_space.subsets must have shape (N, {goal_space.dim}), got {masks.shape}"
+        )
+    if not bool(jnp.all(jnp.sum(masks, axis=-1) >= 1)):
+        raise ValueError("every goal space needs at least one active feature")
+    n_subsets, goal_dim = masks.shape
+    policy_optimizer = optax.multi_transform(
+        {"task": optax.adam(config.task_lr), "subgoal": optax.adam(config.subgoal_lr)},
+        _policy_labels,
+    )
+    return HSD3(
+        config=config,
+        obs_size=obs_size,
+        masks=masks,
+        target_entropy_d=float(config.target_entropy_factor_d * math.log(n_subsets)),
+        target_entropy_c=-float(config.target_entropy_factor_c),
+        task_policy=TaskPolicy(n_subsets, config.hidden, config.depth, config.matmul_dtype),
+        subgoal_policy=SubgoalPolicy(
+            n_subsets, goal_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
+        ),
+        critic=SubsetGoalCritic(config.hidden, config.depth, config.matmul_dtype),
+        policy_optimizer=policy_optimizer,
+        critic_optimizer=optax.adam(config.critic_lr),
+        alpha_optimizer=optax.adam(config.alpha_lr),
+        axis_name=axis_name,
+    )
+
+
+def init(
+    config: HSD3Config | None,
+    obs_size: int,
+    goal_space: GoalSpace,
+    key: Array,
+    axis_name: str | None = None,
+) -> tuple[HSD3, HSD3State]:
+    """``make_hsd3`` and a fresh state in one call: returns (agent, state)."""
+    agent = make_hsd3(obs_size, goal_space, config, axis_name)
+    return agent, agent.init(key)
