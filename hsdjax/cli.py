@@ -4,6 +4,8 @@
     hsdjax pretrain --robot walker --preset paper --out runs/walker [--resume]
     hsdjax pretrain --robot walker --preset smoke --batch-size 64 --env ctrl_cost=0.001
     hsdjax plot runs/walker                                  # learning curves to PNG
+    hsdjax render --robot walker --task hurdles --out walker_hurdles.mp4   # or .gif, .png (strip)
+    hsdjax render --overview --robot walker --out docs/tasks_walker.png    # every task, one grid
 
 Every field of the pre-training configuration is an option (`--batch-size`, `--num-envs`, ...);
 environment hyper-parameters go through `--env NAME=VALUE`.
@@ -17,6 +19,7 @@ import dataclasses
 import json
 import sys
 import time
+from pathlib import Path
 
 
 def _parse_value(text: str):
@@ -117,7 +120,34 @@ def cmd_rollout(args) -> int:
     return 0
 
 
+def cmd_render(args) -> int:
+    from hsdjax import render
+
+    try:
+        if args.overview:
+            if args.task is not None:
+                raise SystemExit("hsdjax render: --overview draws every task; drop --task")
+            if Path(args.out).suffix and Path(args.out).suffix.lower() != ".png":
+                raise ValueError(f"--overview writes a .png or a directory, not {args.out!r}")
+            result = render.overview(args.robot, args.out, width=args.width, height=args.height,
+                                     seed=args.seed)  # fmt: skip
+            for task, error in result["failed"].items():
+                print(f"skipped {task}: {error}", file=sys.stderr)
+            print(result["grid"])
+            return 0
+        render.check_output(args.out)
+        path = render.render_video(args.robot, args.task or "hurdles", args.out, steps=args.steps,
+                                   seed=args.seed, width=args.width, height=args.height,
+                                   camera=args.camera)  # fmt: skip
+    except (ValueError, render.RenderError) as e:
+        raise SystemExit(f"hsdjax render: {e}") from None
+    print(path)
+    return 0
+
+
 def main(argv=None) -> int:
+    from hsdjax.envs import TASKS
+
     parser = argparse.ArgumentParser(
         prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -143,11 +173,30 @@ def main(argv=None) -> int:
     p_roll.add_argument("--steps", type=int, default=200)
     p_roll.add_argument("--seed", type=int, default=0)
 
+    p_render = sub.add_parser("render", help="render a random-action rollout or a task overview",
+                              description="Headless rendering (EGL, else OSMesa; or set "
+                              "MUJOCO_GL). Random actions in [-1, 1].")  # fmt: skip
+    p_render.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
+    p_render.add_argument("--task", default=None, choices=list(TASKS),
+                          help="the task to roll out (default hurdles)")  # fmt: skip
+    p_render.add_argument("--out", required=True,
+                          help=".mp4 / .gif (video) or .png (a strip of frames); with "
+                          "--overview a .png grid or a directory")  # fmt: skip
+    p_render.add_argument("--overview", action="store_true",
+                          help="each benchmark task after reset, wide shot, one grid")  # fmt: skip
+    p_render.add_argument("--steps", type=int, default=200)
+    p_render.add_argument("--seed", type=int, default=0)
+    p_render.add_argument("--width", type=int, default=480)
+    p_render.add_argument("--height", type=int, default=320)
+    p_render.add_argument("--camera", default="track", choices=["track", "wide"])
+
     args = parser.parse_args(argv)
     if args.command == "pretrain":
         return cmd_pretrain(args, fields)
     if args.command == "plot":
         return cmd_plot(args)
+    if args.command == "render":
+        return cmd_render(args)
     return cmd_rollout(args)
 
 
