@@ -35,6 +35,7 @@ class Robot:
     free_quat: qpos address of a free joint's quaternion (re-normalized after reset noise), or None.
     goal_features: mjx.Data -> S^g, shape (goal_space.dim,).
     has_fallen: (mjx.Data, goal features) -> bool, the invalid states of appendix B.
+    height_feature: index of the torso height in the goal features (Stairs makes it relative).
     """
 
     name: str
@@ -46,6 +47,7 @@ class Robot:
     free_quat: int | None
     goal_features: Callable[[mjx.Data], jax.Array]
     has_fallen: Callable[[mjx.Data, jax.Array], jax.Array]
+    height_feature: int
 
     @cached_property
     def mj_model(self) -> mujoco.MjModel:
@@ -74,8 +76,10 @@ class Robot:
 
     def proprioception(self, data: mjx.Data, cfrc_ext: jax.Array) -> jax.Array:
         """S^p: qpos without the global position, qvel, and contact wrenches clipped to [-1, 1]."""
+        # Task models append their own joints (ball, pole) after the robot's: slice them off.
         forces = jnp.clip(cfrc_ext[self.body_ids], -1.0, 1.0).reshape(-1)
-        return jnp.concatenate([data.qpos[self.proprio_qpos], data.qvel, forces])
+        qvel = data.qvel[: self.mj_model.nv]
+        return jnp.concatenate([data.qpos[self.proprio_qpos], qvel, forces])
 
     def noisy_initial_state(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """(qpos, qvel) of appendix A's reset: qpos0 + U(-0.1, 0.1), 0.1 N(0, 1)."""

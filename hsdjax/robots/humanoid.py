@@ -54,4 +54,5 @@ HUMANOID = Robot(
     free_quat=3,
     goal_features=goal_features,
     has_fallen=has_fallen,
+    height_feature=1,
 )

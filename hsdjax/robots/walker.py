@@ -44,4 +44,5 @@ WALKER = Robot(
     free_quat=None,
     goal_features=goal_features,
     has_fallen=has_fallen,
+    height_feature=0,
 )

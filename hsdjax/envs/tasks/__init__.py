@@ -1,0 +1,1 @@
+"""The seven benchmark tasks of appendix A, for both robots: `hsdjax.envs.make(robot, task)`."""

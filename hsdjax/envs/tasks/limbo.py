@@ -1,0 +1,97 @@
+"""Limbo (appendix A, reference 3.3): bars to pass under, +1 per bar passed.
+
+Bars are capsules of radius 0.1 across the corridor at x_i (spaced as hurdles). Bar i's lower
+edge is at H_i ~ U(1.2, 1.5) m for the Walker and U(0.9, 1.2) m for the Humanoid (appendix A;
+the published code draws U(1.0, 1.3) for the Humanoid). Touching a bar is not penalized.
+S^+ = [distance to the next bar, the height of its top (H + 0.2), 1 if not yet cleared]; past
+the last bar it reads [1, 2, flag], as published.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from flax import struct
+
+from hsdjax.envs.tasks.base import (
+    CORRIDOR_HALF_WIDTH,
+    TaskConfig,
+    TaskEnv,
+    check_range,
+    count_behind,
+    sample_line,
+)  # fmt: skip
+from hsdjax.envs.tasks.hurdles import FIRST_OFFSET, POOL, parked
+
+BAR_RADIUS = 0.1
+BAR_HEIGHT = {"walker": (1.2, 1.5), "humanoid": (0.9, 1.2)}  # lower edge, appendix A
+
+
+@dataclasses.dataclass(frozen=True)
+class LimboConfig(TaskConfig):
+    num_obstacles: int = 200
+    spacing: tuple[float, float] = (3.0, 6.0)
+    bar_height: tuple[float, float] = (1.2, 1.5)  # lower edge; `for_robot` sets the Humanoid's
+
+    @classmethod
+    def for_robot(cls, robot: str) -> LimboConfig:
+        return cls(bar_height=BAR_HEIGHT[robot])
+
+    def validate(self) -> None:
+        super().validate()
+        check_range("spacing", self.spacing, minimum=2.5)
+        check_range("bar_height", self.bar_height, minimum=0.0)
+        if not (isinstance(self.num_obstacles, int) and self.num_obstacles >= 1):
+            raise ValueError(f"num_obstacles={self.num_obstacles!r} must be an int >= 1")
+
+
+@struct.dataclass
+class BarCourse:
+    x: jax.Array  # (N,) bar positions, increasing
+    height: jax.Array  # (N,) lower edge H
+
+
+def bar_geom(x: jax.Array, height: jax.Array) -> jax.Array:
+    """Centre of the capsule of a bar at x whose lower edge is at `height` (its size is fixed)."""
+    return jnp.stack([x, jnp.zeros_like(x), height + BAR_RADIUS], -1)
+
+
+def bar_top(height: jax.Array) -> jax.Array:
+    return height + 2 * BAR_RADIUS
+
+
+class Limbo(TaskEnv):
+    name = "limbo"
+    extra_layout = (("next_bar_distance", 1), ("next_bar_top", 1), ("not_cleared", 1))
+
+    def build(self, spec, robot) -> None:
+        self.add_pool(spec, "bar", POOL, mujoco.mjtGeom.mjGEOM_CAPSULE,
+                      (BAR_RADIUS, CORRIDOR_HALF_WIDTH, 0))  # fmt: skip
+
+    def sample_course(self, key):
+        c = self.config
+        k_x, k_h = jax.random.split(key)
+        x = sample_line(k_x, c.num_obstacles, FIRST_OFFSET, c.spacing)
+        h = jax.random.uniform(k_h, (c.num_obstacles,), minval=c.bar_height[0],
+                               maxval=c.bar_height[1])  # fmt: skip
+        return BarCourse(x, h)
+
+    def passed(self, course, x):
+        return count_behind(course.x, x)
+
+    def arrange(self, model, course, x):
+        idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
+        pos = bar_geom(course.x[idx], course.height[idx])
+        return self.place(model, self.pool_ids, parked(pos, valid))
+
+    def extra(self, data, course, progress):
+        x = self.torso_x(data)
+        i = self.passed(course, x)
+        last = i >= self.config.num_obstacles
+        j = jnp.minimum(i, self.config.num_obstacles - 1)
+        dx = jnp.where(last, 1.0, course.x[j] - x)
+        top = jnp.where(last, 2.0, bar_top(course.height[j]))
+        return jnp.stack([dx, top, (i >= progress).astype(jnp.float32)])
