@@ -46,13 +46,19 @@ def time_compiled(fn, args, repeats: int = 3) -> tuple[float, float, object]:
     t0 = time.perf_counter()
     compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(*args))  # warm-up run
+    run_s, out = time_runs(compiled, args, repeats)
+    return compile_s, run_s, out
+
+
+def time_runs(compiled, args, repeats: int = 3) -> tuple[float, object]:
+    """(median run seconds, last output) of an already compiled function, after a warm-up."""
+    out = jax.block_until_ready(compiled(*args))
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         runs.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(runs), out
+    return statistics.median(runs), out
 
 
 def write_json(name: str, payload: dict, out_dir: Path | None = None) -> Path:
