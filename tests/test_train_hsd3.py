@@ -1,0 +1,315 @@
+"""HSD-3 high-level training (Algorithm 2) on the CPU: the high-to-low interface against the
+appendix formulas by hand, and one smoke run of walker/hurdles with a tiny untrained skill
+(c-step action holding, dense transitions, finite losses, evaluation on fixed seeds).
+
+Compiles three walker programs once for the module (the batched reset, the training chunk, the
+evaluation rollout): the smoke preset evaluates as many episodes as it trains environments, so
+the evaluation's initial states reuse the reset's compilation, and XLA's cheaper optimization
+level (`FAST_COMPILE`) halves the compile times.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hsdjax import envs as envs_lib
+from hsdjax import goal_spaces as gs
+from hsdjax.agents import hierarchy as hier
+from hsdjax.train import make_pretrain
+from hsdjax.train import preset as pretrain_preset
+from hsdjax.train.checkpoint import export_skill, load_skill
+from hsdjax.train.hsd3 import (
+    EVAL_SEED,
+    FAST_COMPILE,
+    HSD3TrainConfig,
+    make_trainer,
+    preset,
+    train,
+)
+
+WALKER = gs.walker_goal_space()
+# Appendix B / walker_goal_space ranges: height, x (delta), pitch, left foot (x, z), right foot.
+LOW = np.array([0.95, -3.0, -1.3, -0.72, -1.3, -0.72, -1.3])
+HIGH = np.array([1.5, 3.0, 1.3, 0.99, 0.0, 0.99, 0.0])
+S0 = np.array([1.2, 0.7, 0.1, 0.2, -0.9, 0.3, -1.0], np.float32)  # s^g at the option's start
+S1 = np.array([1.1, 1.0, 0.3, 0.1, -0.8, 0.25, -0.95], np.float32)  # s^g one step later
+
+
+def _subset(space, name: str) -> int:
+    return gs.subset_names(space).index(name)
+
+
+# -- the high-to-low interface by hand -------------------------------------------------------
+
+
+def test_walker_ranges_match_appendix():
+    np.testing.assert_allclose(WALKER.low, LOW, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(WALKER.high, HIGH, rtol=0, atol=1e-6)
+    assert np.asarray(WALKER.delta).tolist() == [False, True] + [False] * 5
+
+
+def test_backproject_x_delta():
+    f = _subset(WALKER, "x")
+    g = np.zeros(7, np.float32)
+    g[1] = 0.5
+    target = np.asarray(hier.backproject(WALKER, S0, f, g))
+    # x is a delta feature: target = s_x + g (h - l) / 2 = 0.7 + 0.5 * 3; others keep s.
+    expected = S0.copy()
+    expected[1] = 0.7 + 0.5 * (3.0 - -3.0) / 2
+    np.testing.assert_allclose(target, expected, atol=1e-6)
+    np.testing.assert_allclose(target[1], 2.2, atol=1e-6)
+
+    mask = np.asarray(hier.subset_mask(WALKER, f))
+    assert mask.tolist() == [0, 1, 0, 0, 0, 0, 0]
+    rel = np.asarray(hier.relative_goal(WALKER, S0, target, mask))
+    np.testing.assert_allclose(rel, [0, 1.5, 0, 0, 0, 0, 0], atol=1e-6)
+
+    # Next step, the robot moved 0.3 forward: the target stays at x = 2.2 (formulation B) and
+    # the appendix update (A) desired + s_prev - s_now gives the same 1.2.
+    rel_b = np.asarray(hier.relative_goal(WALKER, S1, target, mask))
+    rel_a = np.asarray(hier.update_relative_goal(WALKER, rel, S0, S1, mask))
+    np.testing.assert_allclose(rel_b, [0, 1.2, 0, 0, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(rel_a, rel_b, atol=1e-6)
+
+
+def test_backproject_height_pitch_absolute():
+    f = _subset(WALKER, "height+pitch")
+    # Off-mask entries of g are ignored (start_option zeroes them; backproject keeps s there).
+    g = np.array([-0.2, 0.9, 0.6, 0.4, -0.4, 0.1, 0.3], np.float32)
+    target = np.asarray(hier.backproject(WALKER, S0, f, g))
+    # (omega^F)^-1(g) = l + (g + 1) (h - l) / 2 on F.
+    h = 0.95 + (-0.2 + 1) * (1.5 - 0.95) / 2
+    p = -1.3 + (0.6 + 1) * (1.3 - -1.3) / 2
+    np.testing.assert_allclose([h, p], [1.17, 0.78], atol=1e-6)
+    expected = S0.copy()
+    expected[[0, 2]] = [h, p]
+    np.testing.assert_allclose(target, expected, atol=1e-6)
+
+    opt = hier.start_option(WALKER, jnp.asarray(S0), jnp.asarray(f), jnp.asarray(g))
+    np.testing.assert_allclose(opt.goal, [-0.2, 0, 0.6, 0, 0, 0, 0], atol=1e-7)
+    np.testing.assert_allclose(opt.target, expected, atol=1e-6)
+    assert int(opt.step) == 0
+    mask = np.asarray(opt.mask)
+    rel0 = np.asarray(hier.relative_goal(WALKER, S0, opt.target, mask))
+    np.testing.assert_allclose(rel0, [1.17 - 1.2, 0, 0.78 - 0.1, 0, 0, 0, 0], atol=1e-6)
+    rel1 = np.asarray(hier.relative_goal(WALKER, S1, opt.target, mask))
+    np.testing.assert_allclose(rel1, [1.17 - 1.1, 0, 0.78 - 0.3, 0, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(
+        hier.update_relative_goal(WALKER, rel0, S0, S1, mask), rel1, atol=1e-6
+    )
+
+
+def test_per_step_update_wraps_yaw_like_the_absolute_target():
+    space = gs.humanoid_goal_space()
+    f = _subset(space, "x")  # x and yaw (yaw is part of every Humanoid primitive)
+    mask = np.asarray(hier.subset_mask(space, f))
+    s_prev = np.zeros(10, np.float32)
+    s_prev[2] = 2.0
+    s_now = s_prev.copy()
+    s_now[2] = -3.0  # the torso turned past pi
+    target = s_prev.copy()
+    target[2] = 1.5
+    rel_prev = np.asarray(hier.relative_goal(space, s_prev, target, mask))
+    np.testing.assert_allclose(rel_prev[2], -0.5, atol=1e-6)
+    rel_b = np.asarray(hier.relative_goal(space, s_now, target, mask))
+    rel_a = np.asarray(hier.update_relative_goal(space, rel_prev, s_prev, s_now, mask))
+    np.testing.assert_allclose(rel_b[2], 4.5 - 2 * math.pi, atol=1e-5)
+    np.testing.assert_allclose(rel_a, rel_b, atol=1e-5)
+
+
+def test_skill_observation_matches_pretraining_layout():
+    env = envs_lib.make("walker", "pretrain")
+    n = WALKER.dim
+    assert env.spec.extra_layout == (("relative_goal", n), ("goal_space_mask", n))
+    proprio = jnp.arange(env.spec.proprio_size, dtype=jnp.float32)
+    f = _subset(WALKER, "height+pitch")
+    mask = hier.subset_mask(WALKER, f)
+    target = hier.backproject(WALKER, S0, f, jnp.full(n, 0.3))
+    rel = hier.relative_goal(WALKER, S0, target, mask)
+    obs = hier.skill_observation(proprio, rel, mask)
+    assert obs.shape == (env.spec.observation_size,)
+    # PretrainEnv.observe's extra part for the same goal, and the policy input layout.
+    goal = envs_lib.pretrain.Goal(jnp.int32(f), mask, target, jnp.int32(0), jnp.int32(1))
+    extra = jnp.concatenate([gs.relative_goal(WALKER, S0, goal.target, goal.mask), goal.mask])
+    np.testing.assert_allclose(obs, jnp.concatenate([proprio, extra]), atol=0)
+    observation = envs_lib.Observation(proprio, jnp.ones(3), jnp.asarray(S0))
+    np.testing.assert_allclose(
+        hier.high_level_observation(observation), jnp.concatenate([jnp.ones(3), proprio])
+    )
+
+
+def test_config_presets_and_validation():
+    assert preset("smoke").interval == 5
+    assert preset("smoke", task="pole_balance").interval == 1
+    assert preset("paper").num_envs == 1 and preset("parallel").num_envs == 64
+    assert preset("smoke", action_interval=3).interval == 3
+    with pytest.raises(ValueError, match="action_interval"):
+        preset("smoke", action_interval=0)
+    with pytest.raises(ValueError, match="unknown task"):
+        HSD3TrainConfig(task="pretrain").validate()
+    with pytest.raises(ValueError, match="unknown config"):
+        preset("smoke", nope=1)
+
+
+# -- a smoke run -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def skill_dir(tmp_path_factory):
+    """A tiny untrained skill, exported by the pre-training exporter and loaded back."""
+    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
+    obs = jnp.zeros((1, trainer.sac.obs_dim))
+    actor_params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)  # no critic: faster
+    return export_skill(tmp_path_factory.mktemp("skill") / "skill", trainer, actor_params)
+
+
+@pytest.fixture(scope="module")
+def run(skill_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("hsd3_run")
+    config = preset("smoke")
+    assert config.num_envs == config.eval_episodes  # one reset compilation for both
+    with contextlib.redirect_stdout(io.StringIO()):
+        result = train(config, skill_dir, out_dir=out, compiler_options=FAST_COMPILE)
+    return result, out
+
+
+def test_skill_acts_with_tanh_mean(skill_dir):
+    skill = load_skill(skill_dir)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, skill.obs_size))
+    mean, _ = skill.policy.apply(skill.params, obs)
+    np.testing.assert_allclose(hier.skill_action(skill, obs), jnp.tanh(mean), atol=1e-6)
+    np.testing.assert_allclose(
+        hier.skill_action(skill, obs, skill.params), skill.act(obs), atol=1e-6
+    )
+
+
+def test_smoke_run_is_finite(run):
+    result, out = run
+    cfg = result.config
+    assert int(result.state.iteration) == cfg.iterations
+    assert int(result.state.samples) == cfg.iterations * cfg.samples_per_iter
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [3, 6]
+    for r in records:
+        assert "nonfinite_metrics" not in r
+        for k, v in r.items():
+            assert isinstance(v, int | float) and math.isfinite(v), (k, v)
+    # Warm-up is 8 samples = the first iteration; updates ran in the other five.
+    assert records[0]["learn/iterations"] == 2 and records[1]["learn/iterations"] == 3
+    for key in ("learn/critic_loss", "learn/actor_loss", "learn/alpha_c_loss"):
+        assert all(math.isfinite(r[key]) for r in records)
+    assert records[-1]["learn/critic_loss"] > 0
+    for leaf in jax.tree.leaves(jax.device_get(result.state.agent)):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf))
+    final = json.loads((out / "final_evaluation.json").read_text())
+    assert len(final["return"]) == cfg.eval_episodes and final["eval_seed"] == EVAL_SEED
+
+
+def _replay_rows(result) -> dict[str, np.ndarray]:
+    rb = result.state.replay
+    size = int(rb.size)
+    assert 0 < size < rb.capacity  # no wrap-around: rows are in insertion order
+    return {k: np.asarray(v)[:size] for k, v in rb.data.items()}
+
+
+def _options(rows, env):
+    """This environment's options, each a list of row indices in step order."""
+    idx = np.flatnonzero(rows["env"] == env)
+    idx = idx[np.argsort(rows["t"][idx], kind="stable")]
+    options = []
+    for r in idx:
+        if rows["time"][r] == 0:
+            options.append([r])
+        else:
+            options[-1].append(r)
+    return options
+
+
+def test_high_level_action_held_for_c_steps(run):
+    result, _ = run
+    cfg, c = result.config, result.config.interval
+    rows = _replay_rows(result)
+    assert cfg.dense_updates
+    full = 0
+    for env in range(cfg.num_envs):
+        t = np.sort(rows["t"][rows["env"] == env])
+        # Every step up to the last finished option is stored, exactly once.
+        np.testing.assert_array_equal(t, np.arange(t.size))
+        for opt in _options(rows, env):
+            length = len(opt)
+            assert rows["time"][opt].tolist() == list(range(length))
+            # The same (F, g) for the whole option.
+            assert np.all(rows["action_subset"][opt] == rows["action_subset"][opt[0]])
+            np.testing.assert_array_equal(
+                rows["action_goal"][opt], np.broadcast_to(rows["action_goal"][opt[0]], (length, 7))
+            )
+            # g is 0 outside F.
+            mask = np.asarray(WALKER.subsets)[rows["action_subset"][opt[0]]]
+            assert np.all(rows["action_goal"][opt][:, mask == 0] == 0)
+            # c steps, unless the episode ended inside the option (time limit 20 = 4 c, or a fall).
+            ends_episode = rows["terminal"][opt[-1]] > 0 or (rows["t"][opt[-1]] + 1) % 20 == 0
+            assert length == c or ends_episode
+            full += length == c
+    assert full >= 2
+
+
+def test_dense_transitions_match_the_formulas(run):
+    result, _ = run
+    gamma = result.config.discount
+    rows = _replay_rows(result)
+    for env in range(result.config.num_envs):
+        options = _options(rows, env)
+        for k, opt in enumerate(options):
+            length = len(opt)
+            r = rows["step_reward"][opt]
+            for i, row in enumerate(opt):
+                to_go = sum(gamma**m * r[i + m] for m in range(length - i))
+                np.testing.assert_allclose(rows["reward"][row], to_go, rtol=1e-5, atol=1e-6)
+                np.testing.assert_allclose(rows["discount"][row], gamma ** (length - i), rtol=1e-6)
+            # One successor (the next option's start) and one terminal flag for the option.
+            for name in ("next_obs", "terminal"):
+                assert np.all(rows[name][opt] == rows[name][opt[0]])
+            # Without an episode end in between, next_obs is where the next option starts.
+            last_t = rows["t"][opt[-1]]
+            if k + 1 < len(options) and rows["terminal"][opt[-1]] == 0 and (last_t + 1) % 20:
+                np.testing.assert_allclose(
+                    rows["next_obs"][opt[0]], rows["obs"][options[k + 1][0]], atol=1e-6
+                )
+
+
+def test_evaluation_uses_fixed_seeds(run):
+    result, _ = run
+    trainer = result.trainer
+    params = result.state.agent.policy_params
+    first = trainer.run_evaluation(params, jax.random.PRNGKey(1))
+    second = trainer.run_evaluation(params, jax.random.PRNGKey(2))
+    for key in ("return", "score", "length"):
+        assert first[key].shape == (result.config.eval_episodes,)
+        np.testing.assert_array_equal(first[key], second[key])
+        np.testing.assert_array_equal(first[key], result.evaluation[key])
+    assert np.all(first["length"] >= 1) and np.all(first["length"] <= 20)
+    assert np.all(np.isfinite(first["return"])) and np.all(np.isfinite(first["score"]))
+    # Episode e's seed does not depend on how many episodes are evaluated.
+    np.testing.assert_array_equal(trainer.eval_keys(50)[:2], trainer.eval_keys(2))
+    # The same seeds for every trainer (and method): a function of EVAL_SEED only.
+    base = jax.random.PRNGKey(EVAL_SEED)
+    np.testing.assert_array_equal(trainer.eval_keys(2)[1], jax.random.fold_in(base, 1))
+
+
+def test_make_train_pieces_are_pure(skill_dir):
+    from hsdjax.train.hsd3 import make_train
+
+    skill = load_skill(skill_dir)
+    init_fn, chunk_fn, evaluate_fn = make_train(preset("smoke"), skill)
+    assert callable(init_fn) and callable(chunk_fn) and callable(evaluate_fn)
+    trainer = make_trainer(preset("smoke"), skill)
+    assert trainer.obs_size == 3 + trainer.env.spec.proprio_size  # hurdles S^+ is 3 numbers
