@@ -178,7 +178,7 @@ def assert_all_finite(tree):
 
 def test_registry_and_spec():
     assert set(envs.ROBOTS) == {"walker", "humanoid"}
-    assert envs.TASKS == ("pretrain",)
+    assert envs.TASKS[0] == "pretrain" and set(envs.TASKS[1:]) == set(envs.BENCHMARK_TASKS)
     for name, (proprio, extra, feats, act) in SIZES.items():
         env = envs.make(name, "pretrain")
         spec = env.spec

@@ -8,8 +8,9 @@ by row), then take T steps. Every scenario below is a row of that one batch:
   row 1: the same, the obstacle already cleared (progress 1)          -> 0 (no reward twice)
   row 2: 2 cm past it, moving back, cleared                           -> 0 (no negative reward)
   row 3: torso dropped to 0.5 m                                        -> fall: -1, terminal
-  rows 4, 6, 7: task-specific (lava, pole, ball, height above a step)
+  rows 4, 6, 7: task-specific (lava, pole, ball at the wall, height above a step)
   row 5: untouched reset                                               -> observations vs course
+  row 7 (most tasks): two steps before the time limit                 -> done, not terminal
 
 Obstacle scenarios lift the robot 0.3 m and make the course harmless (low hurdles, high bars)
 so that no contact interferes with the scripted motion. Expected values come from the appendix
@@ -62,7 +63,7 @@ def make(robot, task):
 def program(robot, task):
     env = make(robot, task)
 
-    def run(keys, qpos_set, qpos_val, qvel_set, qvel_val, progress, course, course_set):
+    def run(keys, qpos_set, qpos_val, qvel_set, qvel_val, progress, steps, course, course_set):
         s = jax.vmap(env.reset)(keys)
         d = s.data
         d = d.replace(qpos=jnp.where(qpos_set, qpos_val, d.qpos),
@@ -72,7 +73,7 @@ def program(robot, task):
             course_set.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
         task_state = s.task.replace(progress=jnp.where(course_set, progress, s.task.progress),
                                     course=jax.tree.map(pick, course, s.task.course))  # fmt: skip
-        s = s.replace(data=d, task=task_state)
+        s = s.replace(data=d, task=task_state, steps=steps)
 
         def body(s, _):
             s = jax.vmap(env.step)(s, jnp.zeros((B, env.spec.action_size)))
@@ -104,6 +105,7 @@ class Script:
         self.qpos_set, self.qpos_val = np.zeros((B, nq), bool), np.zeros((B, nq), np.float32)
         self.qvel_set, self.qvel_val = np.zeros((B, nv), bool), np.zeros((B, nv), np.float32)
         self.progress = np.zeros(B, np.int32)
+        self.steps = np.zeros(B, np.int32)  # control steps into the episode
         self.course = jax.tree.map(np.array, courses(env))
         self.course_set = np.zeros(B, bool)
         self.robot = robot
@@ -125,7 +127,7 @@ class Script:
     def run(self):
         self.course_set[:] = True  # courses are the sampled ones unless edited
         args = (self.qpos_set, self.qpos_val, self.qvel_set, self.qvel_val, self.progress,
-                self.course, self.course_set)  # fmt: skip
+                self.steps, self.course, self.course_set)  # fmt: skip
         start, final, traj = program(self.robot, self.env.name)(keys(), *args)
         return jax.device_get((start, final, traj))
 
@@ -169,6 +171,8 @@ def scripted(robot, task):
         s.progress[2] = 1
     s.torso(3, z=0.5)
     env = s.env
+    if task != "goal_wall":  # row 7: two steps before the time limit
+        s.steps[7] = env.spec.episode_length - 2
     if task == "gaps":  # row 4: standing in the middle of the first gap, feet below the lava
         s.course.platform_start[4] = s.course.gap_start[4] + 0.7  # every gap 0.7 m wide
         s.torso(4, x=s.course.gap_start[4, 0] + 0.35, z=1.05)
@@ -236,14 +240,13 @@ def test_compiles_steps_and_resets(robot, task):
         assert np.all(traj["reward"][:, 5] == 1.0)
 
 
-def test_time_limit_is_done_not_terminal():
-    env = envs.make("walker", "pole_balance", episode_length=2)
-    step = jax.jit(env.step)
-    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    state = step(state, jnp.zeros(6))
-    assert state.done == 0
-    state = step(state, jnp.zeros(6))
-    assert state.done == 1 and state.terminal == 0 and state.reward == 1.0 and state.steps == 0
+@pytest.mark.parametrize("robot,task", pairs(tuple(t for t in envs.BENCHMARK_TASKS
+                                                 if t != "goal_wall")))  # fmt: skip
+def test_time_limit_is_done_not_terminal(robot, task):
+    _, (_, final, traj) = scripted(robot, task)
+    assert traj["done"][0, 7] == 0.0
+    assert traj["done"][1, 7] == 1.0 and traj["terminal"][1, 7] == 0.0
+    assert final.steps[7] == 1  # the episode restarted, one step ago
 
 
 # -- rewards by scripted states -------------------------------------------------------------------

@@ -42,10 +42,8 @@ penalty; a fall step scores 0), and `length`. The reported numbers are their mea
 Not implemented here: checkpointing / resume of high-level runs (the driver keeps the state in
 memory; `HSD3TrainState` is a pytree that `checkpoint.Checkpointer` could save), data
 parallelism over several devices, and the published code's absolute-x input of the high level.
-The `paper` preset's schedule values are the published-code/Table 5 Walker values as far as
-recalled in this repository (1 environment, 50 steps and 50 updates per iteration, batch 256,
-replay 10^6, 10^4 warm-up samples, gamma 0.99, c = 5); check them against Table 5 before
-reporting paper comparisons.
+The `paper` preset is Table 5 per robot (its learning rates are 10x those of the published
+config, which are the dataclass defaults).
 """
 
 from __future__ import annotations
@@ -203,12 +201,25 @@ def _preset(name: str, robot: str, task: str) -> HSD3TrainConfig:
     if not walker:
         base["task_lr"] = 1e-4  # the published Humanoid config
     if name == "paper":
-        # One training environment, 50 samples then 50 updates per iteration, 5 * 10^6 samples,
-        # evaluation every 10^5 samples (see the module docstring about these values).
+        # Table 5 per robot: Walker 1 environment, 50 samples and 50 updates of batch 256 per
+        # iteration, replay 10^6, 10^3 warm-up samples, evaluation every 1000 iterations, and its
+        # learning rates (10x those of the published config, which are HSD3TrainConfig's
+        # defaults); Humanoid 5 environments x 100 steps (500 samples), batch 512, replay 2 * 10^6,
+        # 10^4 warm-up, evaluation every 400 iterations. Walker's 5 * 10^6 samples are the budget
+        # the appendix reports (Humanoid 5 * 10^7).
+        lrs = (dict(task_lr=3e-3, subgoal_lr=3e-3, critic_lr=1e-3, alpha_lr=1e-3) if walker
+               else dict(task_lr=1e-3, subgoal_lr=3e-3, critic_lr=1e-3, alpha_lr=1e-3))  # fmt: skip
+        base.update(lrs)
+        if walker:
+            return HSD3TrainConfig(
+                **base, num_envs=1, steps_per_iter=50, updates_per_iter=50, batch_size=256,
+                iterations=100_000, warmup_samples=1_000, buffer_size=1_000_000,
+                chunk_iterations=100, eval_every=1000,
+            )  # fmt: skip
         return HSD3TrainConfig(
-            **base, num_envs=1, steps_per_iter=50, updates_per_iter=50, batch_size=256,
-            iterations=100_000, warmup_samples=10_000, buffer_size=1_000_000,
-            chunk_iterations=100, eval_every=2000,
+            **base, num_envs=5, steps_per_iter=100, updates_per_iter=50, batch_size=512,
+            iterations=100_000, warmup_samples=10_000, buffer_size=2_000_000,
+            chunk_iterations=20, eval_every=400,
         )  # fmt: skip
     if name == "parallel":
         # GPU: 64 environments one step each per iteration and 64 updates (the same
