@@ -342,3 +342,23 @@ def sample_line(key: jax.Array, count: int, first: float, spacing: tuple[float, 
 def count_behind(positions: jax.Array, x: jax.Array) -> jax.Array:
     """How many of the sorted `positions` lie strictly behind x (Python's bisect_left)."""
     return jnp.searchsorted(positions, x, side="left").astype(jnp.int32)
+
+
+def uniform(key: jax.Array, count: int, interval: tuple[float, float]) -> jax.Array:
+    return jax.random.uniform(key, (count,), minval=interval[0], maxval=interval[1])
+
+
+class ObstacleLine(TaskEnv):
+    """A course of obstacles at increasing `course.x` (Hurdles, Limbo, HurdlesLimbo): +1 for each
+    one the torso passes; S^+ describes the next one."""
+
+    def passed(self, course, x):
+        return count_behind(course.x, x)
+
+    def next_obstacle(self, data, course):
+        """(torso x, index of the next obstacle clipped to the last, whether none is left,
+        the unclipped index)."""
+        x = self.torso_x(data)
+        i = self.passed(course, x)
+        n = course.x.shape[0]
+        return x, jnp.minimum(i, n - 1), i >= n, i

@@ -19,11 +19,11 @@ from flax import struct
 from hsdjax.envs.tasks.base import (
     CORRIDOR_HALF_WIDTH,
     PARK_Z,
+    ObstacleLine,
     TaskConfig,
-    TaskEnv,
     check_range,
-    count_behind,
     sample_line,
+    uniform,
 )  # fmt: skip
 
 HURDLE_HALF_THICKNESS = 0.05
@@ -67,7 +67,7 @@ def parked(pos: jax.Array, valid: jax.Array) -> jax.Array:
     return jnp.where(valid[:, None], pos, jnp.array([0.0, 0.0, PARK_Z]))
 
 
-class Hurdles(TaskEnv):
+class Hurdles(ObstacleLine):
     name = "hurdles"
     extra_layout = (("next_hurdle_distance", 1), ("next_hurdle_height", 1), ("not_cleared", 1))
 
@@ -80,12 +80,7 @@ class Hurdles(TaskEnv):
         c = self.config
         k_x, k_h = jax.random.split(key)
         x = sample_line(k_x, c.num_obstacles, FIRST_OFFSET, c.spacing)
-        h = jax.random.uniform(k_h, (c.num_obstacles,), minval=c.half_height[0],
-                               maxval=c.half_height[1])  # fmt: skip
-        return HurdleCourse(x, h)
-
-    def passed(self, course, x):
-        return count_behind(course.x, x)
+        return HurdleCourse(x, uniform(k_h, c.num_obstacles, c.half_height))
 
     def arrange(self, model, course, x):
         idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
@@ -93,10 +88,7 @@ class Hurdles(TaskEnv):
         return self.place(model, self.pool_ids, parked(pos, valid), size)
 
     def extra(self, data, course, progress):
-        x = self.torso_x(data)
-        i = self.passed(course, x)
-        last = i >= self.config.num_obstacles
-        j = jnp.minimum(i, self.config.num_obstacles - 1)
+        x, j, last, i = self.next_obstacle(data, course)
         dx = jnp.where(last, 10.0, course.x[j] - x)
         top = jnp.where(last, 0.1, hurdle_top(course.half_height[j]))
         return jnp.stack([dx, top, (i >= progress).astype(jnp.float32)])

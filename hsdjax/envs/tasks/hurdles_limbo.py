@@ -18,11 +18,11 @@ from flax import struct
 
 from hsdjax.envs.tasks.base import (
     CORRIDOR_HALF_WIDTH,
+    ObstacleLine,
     TaskConfig,
-    TaskEnv,
     check_range,
-    count_behind,
     sample_line,
+    uniform,
 )  # fmt: skip
 from hsdjax.envs.tasks.hurdles import (
     FIRST_OFFSET,
@@ -63,7 +63,7 @@ class MixedCourse:
     size: jax.Array  # (N,) h for hurdles (even i), the lower edge H for bars (odd i)
 
 
-class HurdlesLimbo(TaskEnv):
+class HurdlesLimbo(ObstacleLine):
     name = "hurdles_limbo"
     extra_layout = (("next_obstacle_type", 1), ("next_obstacle_distance", 1),
                     ("next_obstacle_height", 1), ("not_cleared", 1))  # fmt: skip
@@ -80,12 +80,8 @@ class HurdlesLimbo(TaskEnv):
         k_x, k_h, k_b = jax.random.split(key, 3)
         n = c.num_obstacles
         x = sample_line(k_x, n, FIRST_OFFSET, c.spacing)
-        h = jax.random.uniform(k_h, (n,), minval=c.half_height[0], maxval=c.half_height[1])
-        b = jax.random.uniform(k_b, (n,), minval=c.bar_height[0], maxval=c.bar_height[1])
+        h, b = uniform(k_h, n, c.half_height), uniform(k_b, n, c.bar_height)
         return MixedCourse(x, jnp.where(jnp.arange(n) % 2 == 0, h, b))
-
-    def passed(self, course, x):
-        return count_behind(course.x, x)
 
     def arrange(self, model, course, x):
         idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
@@ -97,10 +93,7 @@ class HurdlesLimbo(TaskEnv):
         return self.place(model, self.pool_ids, pos, size)
 
     def extra(self, data, course, progress):
-        x = self.torso_x(data)
-        i = self.passed(course, x)
-        last = i >= self.config.num_obstacles
-        j = jnp.minimum(i, self.config.num_obstacles - 1)
+        x, j, last, i = self.next_obstacle(data, course)
         is_bar = j % 2 == 1
         height = jnp.where(is_bar, bar_top(course.size[j]), hurdle_top(course.size[j]))
         kind = jnp.where(last, 0.0, is_bar.astype(jnp.float32))

@@ -18,11 +18,11 @@ from flax import struct
 
 from hsdjax.envs.tasks.base import (
     CORRIDOR_HALF_WIDTH,
+    ObstacleLine,
     TaskConfig,
-    TaskEnv,
     check_range,
-    count_behind,
     sample_line,
+    uniform,
 )  # fmt: skip
 from hsdjax.envs.tasks.hurdles import FIRST_OFFSET, POOL, parked
 
@@ -63,7 +63,7 @@ def bar_top(height: jax.Array) -> jax.Array:
     return height + 2 * BAR_RADIUS
 
 
-class Limbo(TaskEnv):
+class Limbo(ObstacleLine):
     name = "limbo"
     extra_layout = (("next_bar_distance", 1), ("next_bar_top", 1), ("not_cleared", 1))
 
@@ -75,12 +75,7 @@ class Limbo(TaskEnv):
         c = self.config
         k_x, k_h = jax.random.split(key)
         x = sample_line(k_x, c.num_obstacles, FIRST_OFFSET, c.spacing)
-        h = jax.random.uniform(k_h, (c.num_obstacles,), minval=c.bar_height[0],
-                               maxval=c.bar_height[1])  # fmt: skip
-        return BarCourse(x, h)
-
-    def passed(self, course, x):
-        return count_behind(course.x, x)
+        return BarCourse(x, uniform(k_h, c.num_obstacles, c.bar_height))
 
     def arrange(self, model, course, x):
         idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
@@ -88,10 +83,7 @@ class Limbo(TaskEnv):
         return self.place(model, self.pool_ids, parked(pos, valid))
 
     def extra(self, data, course, progress):
-        x = self.torso_x(data)
-        i = self.passed(course, x)
-        last = i >= self.config.num_obstacles
-        j = jnp.minimum(i, self.config.num_obstacles - 1)
+        x, j, last, i = self.next_obstacle(data, course)
         dx = jnp.where(last, 1.0, course.x[j] - x)
         top = jnp.where(last, 2.0, bar_top(course.height[j]))
         return jnp.stack([dx, top, (i >= progress).astype(jnp.float32)])
