@@ -14,7 +14,9 @@ Compiling 16 programs one after another takes longer than a device call may run 
 program takes about a minute to compile for a GPU), so `--jobs K` compiles in K worker processes
 at once. Timing waits until every worker has compiled (a barrier: compiling processes compete
 for the host CPU that launches the GPU's kernels, which skewed a first run by up to 1.8x), then
-the workers take turns: each holds an exclusive file lock while it times.
+the workers take turns: each holds an exclusive file lock while it times. With more programs
+than `--jobs`, later batches start compiling while the first still times, so give `--jobs` at
+least the number of programs (16 for both robots at one batch size).
 """
 
 from __future__ import annotations
