@@ -68,6 +68,7 @@ from flax import linen as nn
 from flax import struct
 
 from hsdjax import replay
+from hsdjax.agents import sac
 from hsdjax.agents.sac import critic_loss, polyak_update
 from hsdjax.goal_spaces import GoalSpace
 from hsdjax.nets import (
@@ -412,14 +413,10 @@ class HSD3:
         return int(self.masks.shape[1])
 
     def _mean(self, tree: PyTree) -> PyTree:
-        return tree if self.axis_name is None else jax.lax.pmean(tree, self.axis_name)
+        return sac.axis_mean(tree, self.axis_name)
 
     def gradient_step(self, objective, params: PyTree, optimizer, opt_state):
-        """One optimizer step on ``objective(params) -> (loss, aux)``, gradients averaged over
-        the data-parallel axis; returns (params, opt_state, loss, aux)."""
-        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
-        updates, opt_state = optimizer.update(self._mean(grads), opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, aux
+        return sac.gradient_step(objective, params, optimizer, opt_state, self.axis_name)
 
     def init(self, key: Array) -> HSD3State:
         """Fresh parameters; the target critic starts as a copy of the online critic."""

@@ -154,6 +154,19 @@ def _batch_fields(batch: Any) -> tuple[Array, ...]:
 # The agent
 
 
+def axis_mean(tree: PyTree, axis_name: str | None) -> PyTree:
+    """`tree` averaged over the data-parallel axis (as is without one)."""
+    return tree if axis_name is None else jax.lax.pmean(tree, axis_name)
+
+
+def gradient_step(objective, params: PyTree, optimizer, opt_state, axis_name: str | None = None):
+    """One optimizer step on ``objective(params) -> (loss, aux)``, gradients averaged over
+    the data-parallel axis; returns (params, opt_state, loss, aux)."""
+    (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
+    updates, opt_state = optimizer.update(axis_mean(grads, axis_name), opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss, aux
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class SAC:
     """SAC networks, optimizers and update functions; all state lives in ``SACState``.
@@ -176,14 +189,10 @@ class SAC:
     axis_name: str | None = None
 
     def _mean(self, tree: PyTree) -> PyTree:
-        return tree if self.axis_name is None else jax.lax.pmean(tree, self.axis_name)
+        return axis_mean(tree, self.axis_name)
 
     def gradient_step(self, objective, params: PyTree, optimizer, opt_state):
-        """One optimizer step on ``objective(params) -> (loss, aux)``, gradients averaged over
-        the data-parallel axis; returns (params, opt_state, loss, aux)."""
-        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
-        updates, opt_state = optimizer.update(self._mean(grads), opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, aux
+        return gradient_step(objective, params, optimizer, opt_state, self.axis_name)
 
     def init(self, key: Array) -> SACState:
         """Fresh parameters; the target critic starts as a copy of the online critic."""
