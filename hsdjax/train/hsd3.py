@@ -66,6 +66,7 @@ from hsdjax import replay
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
 from hsdjax.train.checkpoint import Skill, load_skill
+from hsdjax.train.config_checks import check_dtypes, check_ints
 
 Array = jax.Array
 
@@ -158,14 +159,8 @@ class HSD3TrainConfig:
             "num_envs", "steps_per_iter", "updates_per_iter", "batch_size", "iterations",
             "buffer_size", "hidden", "depth", "chunk_iterations", "eval_episodes",
         ]  # fmt: skip
-        for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}={value!r} must be a positive int")
-        for name in ("warmup_samples", "eval_every", "refresh_period", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name}={value!r} must be a non-negative int")
+        check_ints(self, positive, 1)
+        check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
         c = self.interval
         if isinstance(c, bool) or not isinstance(c, int) or c < 1:
             raise ValueError(
@@ -178,14 +173,7 @@ class HSD3TrainConfig:
                 f"one step may store num_envs * c = {self.num_envs * c} transitions, more than "
                 f"buffer_size={self.buffer_size}"
             )
-        if self.storage_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"storage_dtype={self.storage_dtype!r}; valid choices: 'float32', 'bfloat16'"
-            )
-        if self.matmul_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"matmul_dtype={self.matmul_dtype!r}; valid choices: 'float32', 'bfloat16'"
-            )
+        check_dtypes(self)
         self.agent_config()  # HSD3Config checks the learning rates, temperatures, discount, tau
 
     def to_json(self) -> dict:

@@ -33,6 +33,7 @@ from hsdjax import goal_spaces as gs
 from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
+from hsdjax.train.config_checks import check_dtypes, check_ints
 
 Array = jax.Array
 
@@ -97,14 +98,8 @@ class SkillPretrainConfig:
             "buffer_size", "hidden", "refresh_period", "chunk_iterations",
             "eval_envs_per_space", "controllability_samples",
         ]  # fmt: skip
-        for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}={value!r} must be a positive int")
-        for name in ("warmup_samples", "eval_every", "checkpoint_every", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name}={value!r} must be a non-negative int")
+        check_ints(self, positive, 1)
+        check_ints(self, ("warmup_samples", "eval_every", "checkpoint_every", "seed"), 0)
         for name in ("actor_lr", "critic_lr", "alpha_lr", "reach_lr", "init_alpha", "tau"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
@@ -118,14 +113,7 @@ class SkillPretrainConfig:
                 f"one iteration adds {self.samples_per_iter} samples (num_envs * steps_per_iter), "
                 f"more than buffer_size={self.buffer_size}"
             )
-        if self.storage_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"storage_dtype={self.storage_dtype!r}; valid choices: 'float32', 'bfloat16'"
-            )
-        if self.matmul_dtype not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"matmul_dtype={self.matmul_dtype!r}; valid choices: 'float32', 'bfloat16'"
-            )
+        check_dtypes(self)
         if self.discount is not None and not 0 < self.discount <= 1:
             raise ValueError(f"discount={self.discount!r} must be in (0, 1] or None")
         if self.tau > 1:

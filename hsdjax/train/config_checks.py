@@ -1,0 +1,22 @@
+"""Checks shared by the training configurations (pre-training, high-level training): a bad
+value is named with what it must be, before anything compiles."""
+
+from __future__ import annotations
+
+DTYPES = ("float32", "bfloat16")
+
+
+def check_ints(config, names, minimum: int) -> None:
+    """Each field in `names` is an int (not a bool) >= `minimum` (0 or 1)."""
+    what = "a positive int" if minimum == 1 else "a non-negative int"
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+            raise ValueError(f"{name}={value!r} must be {what}")
+
+
+def check_dtypes(config, names=("storage_dtype", "matmul_dtype")) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if value not in DTYPES:
+            raise ValueError(f"{name}={value!r}; valid choices: 'float32', 'bfloat16'")
