@@ -259,6 +259,20 @@ def test_resume_matches_uninterrupted_run(smoke, resumed):
     assert load_skill(out / "skill").config["train_config"]["iterations"] == 6
 
 
+def test_time_budget_stops_after_the_chunk_that_exceeds_it(tmp_path):
+    # A budget of ~0 is exceeded by the first chunk (3 of 6 iterations): the run stops there and
+    # still evaluates, checkpoints and exports as at the end.
+    out = tmp_path / "budget"
+    result, _ = _run(preset("walker", "smoke", time_budget_min=1e-9), out)
+    assert int(result.state.iteration) == 3
+    final = json.loads((out / "final_evaluation.json").read_text())
+    assert final["iteration"] == 3 and final["stopped_by_time_budget"] is True
+    assert (out / "skill" / "skill.json").exists()
+    ckpt = Checkpointer(out / "checkpoints")
+    assert ckpt.latest_step() == 3
+    ckpt.close()
+
+
 def test_resume_refuses_other_config(resumed, monkeypatch):
     out = resumed[3]
     # Only the saved config is compared before restoring: skip building the state.
@@ -458,6 +472,7 @@ def test_checkpointer_survives_kill_during_async_save(tmp_path):
         (lambda: preset("walker", "smoke", matmul_dtype="int8"), "int8"),
         (lambda: preset("walker", "smoke", learning_rate=1.0), "learning_rate"),
         (lambda: preset("walker", "smoke", tau=2.0), "tau"),
+        (lambda: preset("walker", "smoke", time_budget_min=-1), "time_budget_min=-1"),
         (lambda: SkillPretrainConfig.from_json({"robot": "walker", "bogus": 1}), "bogus"),
     ],
 )

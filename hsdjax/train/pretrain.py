@@ -80,6 +80,10 @@ class SkillPretrainConfig:
     eval_envs_per_space: int = 8  # deterministic episodes per goal space per evaluation
     controllability_samples: int = 512  # replay states per goal space for the estimate
     checkpoint_every: int = 1000  # iterations between checkpoints (0: only at the end)
+    # Wall-clock limit in minutes (0: none): the run stops after the first chunk that ends past
+    # it, then evaluates, checkpoints and exports as at the end; `iterations` is then an upper
+    # bound. For "the best skill in N minutes" runs; the logs show where it stopped.
+    time_budget_min: float = 0.0
     seed: int = 0
 
     @property
@@ -118,6 +122,9 @@ class SkillPretrainConfig:
             raise ValueError(f"discount={self.discount!r} must be in (0, 1] or None")
         if self.tau > 1:
             raise ValueError(f"tau={self.tau!r} must be in (0, 1]")
+        budget = self.time_budget_min
+        if not (isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0):
+            raise ValueError(f"time_budget_min={budget!r} must be a number >= 0 (0: no limit)")
         # Builds the environment config, which checks the overrides' names and values.
         make_env(self)
 
@@ -615,10 +622,11 @@ def pretrain(
     if resume:
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
-        # Only `iterations` may change (extending a run); compare as JSON (tuples are lists).
+        # Only the run's length may change (extending a run); compare as JSON (tuples are lists).
         saved, current = ckpt.saved_config(), json.loads(json.dumps(config.to_json()))
+        length_fields = ("iterations", "time_budget_min")
         diff = sorted(k for k in saved.keys() | current.keys()
-                      if k != "iterations" and saved.get(k) != current.get(k))  # fmt: skip
+                      if k not in length_fields and saved.get(k) != current.get(k))  # fmt: skip
         if diff:
             raise ValueError(f"--resume with a different configuration (fields {diff})")
         state = ckpt.restore(state)
@@ -635,13 +643,17 @@ def pretrain(
     start_iter = int(state.iteration)
     t_start, last_eval, last_ctrl = time.perf_counter(), None, None
     it = start_iter
-    while it < config.iterations:
+    budget_s = config.time_budget_min * 60.0
+    stop = config.iterations
+    while it < stop:
         length = min(config.chunk_iterations, config.iterations - it)
         t0 = time.perf_counter()
         state, stats = chunk(state, length)
         stats = jax.device_get(stats)
         dt = time.perf_counter() - t0
         it = int(state.iteration)
+        if budget_s and time.perf_counter() - t_start >= budget_s:
+            stop = it  # out of time: this chunk is the last; evaluate and save below
         record = {k: float(v) for k, v in stats.items()}
         record.update(
             iteration=it,
@@ -650,7 +662,7 @@ def pretrain(
             env_steps_per_s=length * config.samples_per_iter / dt,
             updates_per_s=length * config.updates_per_iter / dt,
         )
-        due_eval = config.eval_every and it % config.eval_every < length or it >= config.iterations
+        due_eval = config.eval_every and it % config.eval_every < length or it >= stop
         if due_eval:
             last_eval = jax.device_get(evaluate(state.sac.actor_params))
             key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
@@ -663,7 +675,7 @@ def pretrain(
             print(f"iter {it}/{config.iterations} samples {record['samples']} "
                   f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
         due_ckpt = config.checkpoint_every and it % config.checkpoint_every < length
-        if ckpt is not None and (due_ckpt or it >= config.iterations):
+        if ckpt is not None and (due_ckpt or it >= stop):
             ckpt.save(it, state, config.to_json())
     wall = time.perf_counter() - t_start
     if out is not None:
@@ -677,6 +689,7 @@ def pretrain(
                 "final_distance": np.asarray(last_eval["final_distance"]).tolist(),
                 "controllability": np.asarray(last_ctrl).tolist(),
                 "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
+                "stopped_by_time_budget": it < config.iterations,
             }, indent=1))  # fmt: skip
         logger.close()
     return PretrainResult(config, state, last_eval, last_ctrl, out, wall)
