@@ -353,3 +353,61 @@ def test_config_and_batch_validation(agent, state):
     del bad["time"]
     with pytest.raises(ValueError, match="time"):
         hsd3.as_batch(bad)
+
+
+# ------------------------------------------------------------------------------------------------
+# SD (one allowed goal space) and HSD-Bandit (uniform choice, plain critic) on the same agent
+
+
+def test_soft_value_with_one_allowed_goal_space_is_plain_sac():
+    # Goal space 1 only (p = (0, 1)): V = min_k Q[1] - alpha_c[1] lp_1, with no alpha_d term,
+    # and a disallowed Q of any size (here 1e6) never enters.
+    logits = np.array([[hsd3.DISALLOWED_LOGIT, 0.0]] * 2, np.float32)
+    q = Q.copy()
+    q[:, :, 0] = 1e6
+    v = hsd3.soft_value(logits, q, LOG_PROB_C, ALPHA_C, ALPHA_D, log_num_choices=0.0)
+    np.testing.assert_allclose(v, [2.0 - 2.0 * 0.4, -2.0 - 2.0 * -1.5], rtol=1e-6)
+
+
+def test_sd_update_leaves_pi_f_and_alpha_d_alone(agent, update):
+    allowed = jax.nn.one_hot(30, 31)  # the full goal space (the last subset)
+    s0 = jax.jit(agent.init)(jax.random.key(1), allowed)
+    s, metrics = update(s0, _batch(jax.random.key(2)), jax.random.key(3))
+    assert all(bool(jnp.isfinite(v)) for v in metrics.values()), metrics
+    assert float(metrics["entropy_d"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(s.log_alpha_d) == float(s0.log_alpha_d)  # target 0 log 1 = H: no gradient
+    jax.tree.map(np.testing.assert_array_equal, s.policy_params["task"], s0.policy_params["task"])
+    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), s.policy_params["subgoal"],
+                         s0.policy_params["subgoal"])  # fmt: skip
+    assert any(jax.tree.leaves(moved))
+    obs = jax.random.normal(jax.random.key(4), (64, OBS))
+    for deterministic in (True, False):
+        subset, _ = agent.act(s.policy_params, obs, jax.random.key(5), deterministic, allowed)
+        assert np.all(np.asarray(subset) == 30)
+    subset, goal = agent.random_action(jax.random.key(6), (64,), allowed)
+    assert np.all(np.asarray(subset) == 30) and np.all(np.asarray(goal) != 0)
+
+
+def test_uniform_task_choice_and_plain_critic():
+    config = HSD3Config(hidden=16, task_choice="uniform", critic_input="plain")
+    bandit = hsd3.make_hsd3(OBS, walker_goal_space(), config)
+    allowed = jnp.zeros(31).at[jnp.array([0, 4, 9])].set(1.0)
+    s0 = bandit.init(jax.random.key(0), allowed)
+    # Plain critic input: goal (7) + one-hot (31) + time (1) = 39 inputs, no 31 x 7 channels.
+    # (Twin kernels are stacked: (2, inputs, hidden).)
+    inputs = {x.shape[1] for x in jax.tree.leaves(s0.critic_params) if x.ndim == 3}
+    assert OBS + 39 in inputs and OBS + 31 * 7 + 32 not in inputs
+    obs = jax.random.normal(jax.random.key(1), (300, OBS))
+    logits = bandit.task_logits(s0.policy_params, obs, allowed)
+    probs = np.asarray(jax.nn.softmax(logits, axis=-1))
+    np.testing.assert_allclose(probs[:, [0, 4, 9]], 1 / 3, rtol=1e-6)
+    subset, _ = bandit.act(s0.policy_params, obs, jax.random.key(2), False, allowed)
+    assert set(np.unique(np.asarray(subset))) == {0, 4, 9}
+    s, metrics = jax.jit(bandit.update)(s0, _batch(jax.random.key(3)), jax.random.key(4))
+    assert float(metrics["entropy_d"]) == pytest.approx(math.log(3), rel=1e-5)
+    assert float(s.log_alpha_d) == float(s0.log_alpha_d)
+    assert all(bool(jnp.isfinite(v)) for v in metrics.values())
+    with pytest.raises(ValueError, match="task_choice='greedy'"):
+        HSD3Config(task_choice="greedy")
+    with pytest.raises(ValueError, match="allowed must have shape"):
+        bandit.init(jax.random.key(0), jnp.ones(5))

@@ -49,6 +49,12 @@ Where the sources differ, and what is done here:
   both temperatures; the published Walker config (spec 5.1) uses 1e-4 (Q), 3e-4 (pi_f), 3e-4
   (pi_g) and 1e-4 (temperatures). The defaults follow the published config.
 
+The same agent runs the single-goal-space and bandit variants (reference 5.2, 5.3): SD is
+``allowed`` = one goal space (then p_F = 1, H = 0 and log N_allowed = 0, so the losses reduce to
+a plain continuous SAC on g with temperature alpha_c[F]); HSD-Bandit is ``task_choice="uniform"``
+(F uniform over the allowed goal spaces in acting and in the exact expectation, pi_f and alpha_d
+unused) with ``critic_input="plain"``. The training loop picks F at evaluation for the bandit.
+
 Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = polyak 0.995), as in
 ``sac.py``. ``terminal = 1`` means: do not bootstrap (the training loop sets it when the option's
 reward window ended in a real terminal state).
@@ -97,6 +103,13 @@ BATCH_KEYS = (
 )
 
 
+TASK_CHOICES = ("learned", "uniform")
+CRITIC_INPUTS = ("channels", "plain")
+
+# Logit of a goal space that is not allowed: finite, so p * log p stays 0 (not nan) where p = 0.
+DISALLOWED_LOGIT = -1e9
+
+
 def _static(default: Any) -> Any:
     return struct.field(pytree_node=False, default=default)
 
@@ -118,6 +131,12 @@ class HSD3Config:
     target_entropy_factor_d: float = _static(0.5)  # target_d = factor * log N
     target_entropy_factor_c: float = _static(1.0)  # target_c = -factor (per active dimension)
     matmul_dtype: Any = _static(None)  # None/float32, or jnp.bfloat16 for bf16 matmuls
+    # How F is chosen: "learned" (HSD-3: pi_f trained with the factorized losses) or "uniform"
+    # (HSD-Bandit and SD: F uniform over the allowed goal spaces, pi_f and alpha_d unused).
+    task_choice: str = _static("learned")
+    # The critic's goal input: one channel per goal space (HSD-3, HSD-Bandit per appendix E) or
+    # "plain" concat[g, one_hot(F), time] (the published HSD-Bandit's critic, reference 5.2).
+    critic_input: str = _static("channels")
 
     def __post_init__(self) -> None:
         for name in ("hidden", "depth"):
@@ -154,6 +173,10 @@ class HSD3Config:
                 f"{self.target_entropy_factor_c!r}"
             )
         check_matmul_dtype(self.matmul_dtype)
+        if self.task_choice not in TASK_CHOICES:
+            raise ValueError(f"task_choice={self.task_choice!r}; valid: {list(TASK_CHOICES)}")
+        if self.critic_input not in CRITIC_INPUTS:
+            raise ValueError(f"critic_input={self.critic_input!r}; valid: {list(CRITIC_INPUTS)}")
 
     def _check_positive(self, name: str) -> None:
         value = getattr(self, name)
@@ -200,6 +223,9 @@ class HSD3State:
     critic_opt_state: optax.OptState
     alpha_opt_state: optax.OptState
     step: Array
+    # (N,) 1 for goal spaces F may take, 0 otherwise (all ones for HSD-3; one-hot for SD). Data,
+    # not a compile-time constant, so runs with different goal spaces vmap into one program.
+    allowed: Array
 
 
 # ------------------------------------------------------------------------------------------------
@@ -244,6 +270,12 @@ class SubgoalPolicy(nn.Module):
         return mean, jnp.clip(log_std, self.log_std_min, self.log_std_max)
 
 
+def plain_action_input(subset_onehot: Array, goal: Array, time: Array) -> Array:
+    """concat[goal, one_hot, time]: every goal space shares the same n goal inputs."""
+    time = jnp.asarray(time, jnp.float32)[..., None]
+    return jnp.concatenate([goal, subset_onehot, time], axis=-1)
+
+
 def critic_action_input(subset_onehot: Array, goal: Array, time: Array) -> Array:
     """The critic's action features concat[one_hot (x) goal, one_hot, time].
 
@@ -263,10 +295,12 @@ class SubsetGoalCritic(nn.Module):
     depth: int = 4
     matmul_dtype: Any = None
     num_critics: int = 2
+    channels: bool = True  # False: `plain_action_input`
 
     @nn.compact
     def __call__(self, obs: Array, subset_onehot: Array, goal: Array, time: Array) -> Array:
-        action = critic_action_input(subset_onehot, goal, time)
+        build = critic_action_input if self.channels else plain_action_input
+        action = build(subset_onehot, goal, time)
         obs = jnp.broadcast_to(obs, (*action.shape[:-1], obs.shape[-1]))
         critic = TwinQ(self.hidden, self.depth, self.matmul_dtype, self.num_critics, name="twin")
         return critic(obs, action)
@@ -306,17 +340,26 @@ def categorical_entropy(logits: Array) -> Array:
 
 
 def soft_value(
-    logits: Array, q: Array, log_prob_c: Array, alpha_c: Array, alpha_d: Array | float
+    logits: Array,
+    q: Array,
+    log_prob_c: Array,
+    alpha_c: Array,
+    alpha_d: Array | float,
+    log_num_choices: Array | float | None = None,
 ) -> Array:
     """V = sum_F p_F (min_k q_k[F] - alpha_c[F] lp_F) + alpha_d (H - log N), shape (B,).
 
     logits (B, N); q (num_critics, B, N); log_prob_c (B, N); alpha_c (N,); alpha_d scalar.
+    ``log_num_choices``: log of the number of allowed goal spaces (default log N). With fewer
+    allowed (SD: one), the uniform policy over them keeps the term at 0 instead of adding the
+    constant -alpha_d log N to every reward.
     """
-    n = logits.shape[-1]
+    log_n = math.log(logits.shape[-1]) if log_num_choices is None else log_num_choices
     probs = jax.nn.softmax(logits, axis=-1)
     per_subset = jnp.min(q, axis=0) - alpha_c * log_prob_c
+    per_subset = jnp.where(probs > 0, per_subset, 0.0)  # a disallowed F's Q never leaks in
     entropy = categorical_entropy(logits)
-    return jnp.sum(probs * per_subset, axis=-1) + alpha_d * (entropy - math.log(n))
+    return jnp.sum(probs * per_subset, axis=-1) + alpha_d * (entropy - log_n)
 
 
 def critic_target(
@@ -328,15 +371,21 @@ def critic_target(
     next_log_prob_c: Array,
     alpha_c: Array,
     alpha_d: Array | float,
+    log_num_choices: Array | float | None = None,
 ) -> Array:
     """y = reward + discount (1 - terminal) V(s') with ``soft_value``; gradient-stopped, (B,)."""
     not_done = 1.0 - terminal.astype(jnp.float32)
-    value = soft_value(next_logits, next_q, next_log_prob_c, alpha_c, alpha_d)
+    value = soft_value(next_logits, next_q, next_log_prob_c, alpha_c, alpha_d, log_num_choices)
     return jax.lax.stop_gradient(reward + discount * not_done * value)
 
 
 def actor_loss(
-    logits: Array, q: Array, log_prob_c: Array, alpha_c: Array, alpha_d: Array | float
+    logits: Array,
+    q: Array,
+    log_prob_c: Array,
+    alpha_c: Array,
+    alpha_d: Array | float,
+    log_num_choices: Array | float | None = None,
 ) -> Array:
     """mean_B [sum_F p_F (alpha_c[F] lp_F - min_k q_k[F]) - alpha_d (H - log N)] = -mean_B V.
 
@@ -344,7 +393,7 @@ def actor_loss(
     """
     alpha_c = jax.lax.stop_gradient(alpha_c)
     alpha_d = jax.lax.stop_gradient(alpha_d)
-    return -jnp.mean(soft_value(logits, q, log_prob_c, alpha_c, alpha_d))
+    return -jnp.mean(soft_value(logits, q, log_prob_c, alpha_c, alpha_d, log_num_choices))
 
 
 def alpha_c_loss(log_alpha_c: Array, probs: Array, log_prob_c: Array, target_c: float) -> Array:
@@ -418,8 +467,11 @@ class HSD3:
     def gradient_step(self, objective, params: PyTree, optimizer, opt_state):
         return sac.gradient_step(objective, params, optimizer, opt_state, self.axis_name)
 
-    def init(self, key: Array) -> HSD3State:
-        """Fresh parameters; the target critic starts as a copy of the online critic."""
+    def init(self, key: Array, allowed: Array | None = None) -> HSD3State:
+        """Fresh parameters; the target critic starts as a copy of the online critic.
+
+        ``allowed`` (N,): the goal spaces F may take (default all; see ``HSD3State.allowed``).
+        """
         k_task, k_goal, k_critic = jax.random.split(key, 3)
         obs = jnp.zeros((1, self.obs_size), jnp.float32)
         policy_params = {
@@ -445,20 +497,52 @@ class HSD3:
             critic_opt_state=self.critic_optimizer.init(critic_params),
             alpha_opt_state=self.alpha_optimizer.init({"d": log_alpha_d, "c": log_alpha_c}),
             step=jnp.zeros((), jnp.int32),
+            allowed=self.check_allowed(allowed),
         )
+
+    def check_allowed(self, allowed: Array | None) -> Array:
+        """``allowed`` as an (N,) float32 0/1 mask (all ones for None)."""
+        if allowed is None:
+            return jnp.ones((self.num_subsets,), jnp.float32)
+        allowed = jnp.asarray(allowed, jnp.float32)
+        if allowed.shape != (self.num_subsets,):
+            raise ValueError(
+                f"allowed must have shape ({self.num_subsets},), one entry per goal space; "
+                f"got {allowed.shape}"
+            )
+        return allowed
+
+    def task_logits(self, policy_params: PyTree, obs: Array, allowed: Array | None) -> Array:
+        """pi_f's logits (..., N) restricted to the allowed goal spaces; constant (uniform over
+        them) for ``task_choice="uniform"``."""
+        allowed = self.check_allowed(allowed) > 0
+        if self.config.task_choice == "uniform":
+            logits = jnp.zeros((*obs.shape[:-1], self.num_subsets), jnp.float32)
+        else:
+            logits = self.task_policy.apply(policy_params["task"], obs).astype(jnp.float32)
+        return jnp.where(allowed, logits, DISALLOWED_LOGIT)
+
+    @staticmethod
+    def log_num_choices(allowed: Array) -> Array:
+        return jnp.log(jnp.maximum(jnp.sum(allowed), 1.0))
 
     # -- acting ----------------------------------------------------------------------------------
 
     def act(
-        self, policy_params: PyTree, obs: Array, key: Array, deterministic: bool | Array = False
+        self,
+        policy_params: PyTree,
+        obs: Array,
+        key: Array,
+        deterministic: bool | Array = False,
+        allowed: Array | None = None,
     ) -> tuple[Array, Array]:
         """(subset F int32 (...,), goal (..., n) in [-1, 1], 0 outside F) for obs (..., obs_size).
 
         Sampled: F ~ pi_f, g ~ head F of pi_g. Deterministic: argmax logits and tanh(mean) of that
-        head (the published evaluation policy).
+        head (the published evaluation policy). F is restricted to ``allowed`` (default all).
         """
         k_subset, k_goal = jax.random.split(key)
-        logits = self.task_policy.apply(policy_params["task"], obs)
+        logits = self.task_logits(policy_params, obs, allowed)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         sampled_goals, _ = sample_subgoals(k_goal, mean, log_std, self.masks)
         mean_goals = jnp.where(self.masks > 0, deterministic_action(mean), 0.0)
@@ -471,19 +555,24 @@ class HSD3:
         goal = jnp.take_along_axis(goals, subset[..., None, None], axis=-2)[..., 0, :]
         return subset, goal
 
-    def random_action(self, key: Array, batch_shape: tuple[int, ...] = ()) -> tuple[Array, Array]:
-        """Warm-up action: F uniform over the N goal spaces, g ~ U[-1, 1]^n masked to F."""
+    def random_action(
+        self, key: Array, batch_shape: tuple[int, ...] = (), allowed: Array | None = None
+    ) -> tuple[Array, Array]:
+        """Warm-up action: F uniform over the allowed goal spaces, g ~ U[-1, 1]^n masked to F."""
         k_subset, k_goal = jax.random.split(key)
-        subset = jax.random.randint(k_subset, batch_shape, 0, self.num_subsets, jnp.int32)
+        uniform = jnp.where(self.check_allowed(allowed) > 0, 0.0, DISALLOWED_LOGIT)
+        subset = jax.random.categorical(k_subset, uniform, shape=batch_shape).astype(jnp.int32)
         goal = jax.random.uniform(k_goal, (*batch_shape, self.goal_dim), minval=-1.0, maxval=1.0)
         return subset, jnp.where(self.masks[subset] > 0, goal, 0.0)
 
     # -- losses ----------------------------------------------------------------------------------
 
-    def _all_subsets(self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array):
+    def _all_subsets(
+        self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array, allowed: Array
+    ):
         """pi_f logits (B, N), per-head goals/log-probs (B, N, n)/(B, N) and Q (K, B, N) at time 0
         for every goal space F (the full expectation over the discrete choice)."""
-        logits = self.task_policy.apply(policy_params["task"], obs)
+        logits = self.task_logits(policy_params, obs, allowed)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         goals, log_prob_c = sample_subgoals(key, mean, log_std, self.masks)
         onehots = jnp.eye(self.num_subsets, dtype=jnp.float32)
@@ -500,7 +589,7 @@ class HSD3:
         """Critic target y (B,) with g^F ~ pi_g(s') drawn with ``key`` and the target critic."""
         batch = as_batch(batch)
         logits, _, log_prob_c, q = self._all_subsets(
-            state.policy_params, state.target_critic_params, batch.next_obs, key
+            state.policy_params, state.target_critic_params, batch.next_obs, key, state.allowed
         )
         return critic_target(
             batch.reward.astype(jnp.float32),
@@ -511,6 +600,7 @@ class HSD3:
             log_prob_c,
             jnp.exp(state.log_alpha_c),
             jnp.exp(state.log_alpha_d),
+            self.log_num_choices(state.allowed),
         )
 
     def update(
@@ -526,6 +616,7 @@ class HSD3:
         alpha_c = jnp.exp(state.log_alpha_c)
         alpha_d = jnp.exp(state.log_alpha_d)
         target = self.td_target(state, batch, k_target)
+        log_n = self.log_num_choices(state.allowed)
         onehot = jax.nn.one_hot(batch.action_subset, self.num_subsets, dtype=jnp.float32)
         goal = jnp.where(self.masks[batch.action_subset] > 0, batch.action_goal, 0.0)
 
@@ -539,9 +630,10 @@ class HSD3:
 
         def actor_objective(params: PyTree) -> tuple[Array, tuple[Array, Array]]:
             logits, _, log_prob_c, q_pi = self._all_subsets(
-                params, critic_params, batch.obs, k_actor
+                params, critic_params, batch.obs, k_actor, state.allowed
             )
-            return actor_loss(logits, q_pi, log_prob_c, alpha_c, alpha_d), (logits, log_prob_c)
+            loss = actor_loss(logits, q_pi, log_prob_c, alpha_c, alpha_d, log_n)
+            return loss, (logits, log_prob_c)
 
         policy_params, policy_opt_state, a_loss, (logits, log_prob_c) = self.gradient_step(
             actor_objective, state.policy_params, self.policy_optimizer, state.policy_opt_state
@@ -551,7 +643,11 @@ class HSD3:
 
         def temperature_objective(log_alpha: dict[str, Array]) -> tuple[Array, tuple]:
             loss_c = alpha_c_loss(log_alpha["c"], probs, log_prob_c, self.target_entropy_c)
-            loss_d = alpha_d_loss(log_alpha["d"], entropy_d, self.target_entropy_d)
+            # target_d = factor * log(number of allowed goal spaces): target_entropy_d for all N.
+            target_d = self.config.target_entropy_factor_d * log_n
+            loss_d = alpha_d_loss(log_alpha["d"], entropy_d, target_d)
+            if self.config.task_choice == "uniform":  # no discrete policy: alpha_d stays put
+                loss_d = 0.0 * loss_d
             return loss_c + loss_d, (loss_c, loss_d)
 
         log_alpha, alpha_opt_state, _, (loss_c, loss_d) = self.gradient_step(
@@ -573,6 +669,7 @@ class HSD3:
             critic_opt_state=critic_opt_state,
             alpha_opt_state=alpha_opt_state,
             step=state.step + 1,
+            allowed=state.allowed,
         )
         metrics = self._mean(
             {
@@ -668,7 +765,10 @@ def make_hsd3(
         subgoal_policy=SubgoalPolicy(
             n_subsets, goal_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
         ),
-        critic=SubsetGoalCritic(config.hidden, config.depth, config.matmul_dtype),
+        critic=SubsetGoalCritic(
+            config.hidden, config.depth, config.matmul_dtype,
+            channels=config.critic_input == "channels",
+        ),  # fmt: skip
         policy_optimizer=policy_optimizer,
         critic_optimizer=optax.adam(config.critic_lr),
         alpha_optimizer=optax.adam(config.alpha_lr),
