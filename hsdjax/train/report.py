@@ -1,0 +1,281 @@
+"""The paper's learning curves and a Table-1-style table from high-level training runs.
+
+Reads run directories, found recursively under the given paths: `config.json` (robot, task,
+method, and `runs`: one {"seed", "goal_space"} per vmapped run) and `evaluations.jsonl` (one
+evaluation per line; `<metric>_mean` has one value per run, `samples` counts steps per run).
+`report(paths, out_dir)` pools the seeds of each (robot, task, method), across directories
+too (on the evaluation `samples` they all have), and writes to out_dir:
+- `table.md`: final mean ± std (n seeds) per method and task, the best per task in bold, and
+  per task the SD* sweep (every goal space; the best one is what SD* reports);
+- `curves.png`: mean ± 1 std against samples, one panel per (robot, task);
+- `summary.json`: the same numbers and curves.
+Needs numpy, and matplotlib for curves.png only (its Agg canvas: the process-wide backend is
+left alone).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+METHODS = {"hsd3": "HSD-3", "sd": "SD", "sd_star": "SD*", "hsd_bandit": "HSD-Bandit", "sac": "SAC"}
+METRICS = ("return", "score")
+_LISTS = ("return_mean", "score_mean", "return", "score")
+
+
+def find_runs(paths: Iterable[str | Path]) -> list[Path]:
+    """Run directories (with config.json and evaluations.jsonl) at or below `paths`."""
+    found: dict[Path, Path] = {}
+    for p in map(Path, paths):
+        for cfg in sorted(p.rglob("config.json")):
+            if (cfg.parent / "evaluations.jsonl").is_file():
+                found.setdefault(cfg.parent.resolve(), cfg.parent)
+    return list(found.values())
+
+
+def _read_run(run_dir: Path, metric: str) -> dict | None:
+    cfg_path, ev_path = run_dir / "config.json", run_dir / "evaluations.jsonl"
+    try:
+        cfg = json.loads(cfg_path.read_text())
+        robot, task, method, runs = (cfg[k] for k in ("robot", "task", "method", "runs"))
+        seeds, spaces = [r["seed"] for r in runs], [r.get("goal_space") for r in runs]
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
+        raise ValueError(f"{cfg_path}: needs robot, task, method and runs ({e!r})") from e
+    if method not in METHODS:
+        raise ValueError(f"{cfg_path}: method {method!r} is not one of {list(METHODS)}")
+    if not runs or (method == "sd_star" and None in spaces):
+        raise ValueError(f"{cfg_path}: no runs, or an sd_star run without a goal_space")
+    by_iter: dict = {}
+    for n, line in enumerate(ev_path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            samples, vals = int(rec["samples"]), np.asarray(rec[f"{metric}_mean"], float)
+            it = rec["iteration"]
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{ev_path}:{n}: malformed evaluation line ({e!r})") from e
+        bad = [
+            k
+            for k in _LISTS
+            if k in rec and not (isinstance(rec[k], list) and len(rec[k]) == len(runs))
+        ]
+        if bad or vals.shape != (len(runs),):
+            raise ValueError(
+                f"{ev_path}:{n}: {bad or [f'{metric}_mean']} should have one entry "
+                f"per run: {cfg_path.name} lists {len(runs)} runs"
+            )
+        by_iter[it] = (samples, vals)  # a resumed run logs its iterations again: the last wins
+    if not by_iter:
+        warnings.warn(f"{ev_path} holds no evaluations yet: skipping {run_dir}", stacklevel=2)
+        return None
+    rows = sorted(by_iter.values(), key=lambda r: r[0])
+    return {
+        "dir": run_dir,
+        "robot": robot,
+        "task": task,
+        "method": method,
+        "seeds": seeds,
+        "spaces": spaces,
+        "samples": np.array([r[0] for r in rows]),
+        "values": np.stack([r[1] for r in rows]),
+    }
+
+
+def _f(x) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def _pool(key: tuple, segs: list[tuple], at_samples: float | None) -> dict:
+    """Seeds of one group, from one or more directories, on the samples all of them have."""
+    common = set.intersection(*(set(s.tolist()) for _, s, _, _ in segs))
+    if not common:
+        raise ValueError(
+            f"{'/'.join(map(str, key[:3]))}: the directories "
+            f"{[str(d) for d, *_ in segs]} share no evaluation `samples` value, "
+            "so their seeds cannot be pooled"
+        )
+    xs = np.array(sorted(common))
+    vals = np.concatenate([v[np.searchsorted(s, xs)] for _, s, v, _ in segs], axis=1)
+    mean, std = vals.mean(axis=1), vals.std(axis=1)  # ddof=0, as the table's footnote says
+    i = len(xs) - 1 if at_samples is None else int(np.argmin(np.abs(xs - at_samples)))
+    seeds = [seed for *_, ss in segs for seed in ss]
+    return {
+        "final_mean": _f(mean[i]),
+        "final_std": _f(std[i]),
+        "seeds": seeds,
+        "n": len(seeds),
+        "samples": int(xs[i]),
+        "dirs": sorted({str(d) for d, *_ in segs}),
+        "curve": {
+            "samples": xs.tolist(),
+            "mean": [_f(m) for m in mean],
+            "std": [_f(s) for s in std],
+        },
+    }
+
+
+def _rank(stats: dict) -> float:
+    return -stats["final_mean"] if stats["final_mean"] is not None else math.inf
+
+
+def _fmt_samples(x: float) -> str:
+    for div, unit in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= div:
+            return f"{x / div:.3g}{unit}"
+    return f"{x:g}"
+
+
+def _cell(s: dict, bold: bool = False) -> str:
+    m, sd = s["final_mean"], s["final_std"]
+    if m is None:
+        return f"nan ({s['n']})"  # never bold: NaN is no best
+    # three significant digits of the mean, the std to the same decimal place
+    d = 3 if m == 0 else min(3, max(0, 2 - math.floor(math.log10(abs(m)))))
+    text = f"{m:.{d}f} ± {sd:.{d}f} ({s['n']})"
+    return f"**{text}**" if bold else text
+
+
+def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) -> str:
+    when = (
+        "final = last evaluation"
+        if at_samples is None
+        else f"at ~{_fmt_samples(at_samples)} samples (the nearest evaluation)"
+    )
+    out = [f"Mean evaluation {metric}, {when}; mean ± std across seeds (n seeds).", ""]
+    for robot, tasks in results.items():
+        out += [
+            f"## {robot}",
+            "",
+            "| Method | " + " | ".join(tasks) + " |",
+            "|---" * (len(tasks) + 1) + "|",
+        ]
+        best = {t: min(map(_rank, by_m.values())) for t, by_m in tasks.items()}
+        for m in (m for m in METHODS if any(m in by_m for by_m in tasks.values())):
+            cells = [
+                "–" if (s := by_m.get(m)) is None else _cell(s, _rank(s) == best[t] < math.inf)
+                for t, by_m in tasks.items()
+            ]
+            out.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
+        for task, entries in sweep.get(robot, {}).items():
+            out += [
+                "",
+                f"### SD* sweep: {robot} {task}",
+                "",
+                f"| Goal space | final {metric} |",
+                "|---|---|",
+            ]
+            out += [f"| {e['goal_space']} | {_cell(e, i == 0)} |" for i, e in enumerate(entries)]
+        out.append("")
+    out.append(
+        "std: population standard deviation (ddof=0) across seeds; n: number of seeds. "
+        "SD*: the goal space with the best final mean in its sweep (bold there)."
+    )
+    return "\n".join(out) + "\n"
+
+
+def _plot(results: dict, metric: str, path: Path) -> None:
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.ticker import FuncFormatter
+    except ImportError as e:
+        raise ImportError(
+            "curves.png needs matplotlib (pip install matplotlib); "
+            "report(..., plot=False) writes the table and summary only"
+        ) from e
+    panels = [(r, t, by_m) for r, tasks in results.items() for t, by_m in tasks.items()]
+    ncols = min(4, len(panels))
+    nrows = math.ceil(len(panels) / ncols)
+    fig = Figure(figsize=(4 * ncols, 3.2 * nrows + 0.7))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    legend: dict[str, object] = {}
+    for ax, (robot, task, by_m) in zip(axes, panels, strict=False):
+        for color, m in enumerate(METHODS):
+            if (s := by_m.get(m)) is None:
+                continue
+            c = s["curve"]
+            x, y = np.array(c["samples"]), np.array(c["mean"], float)
+            sd = np.array(c["std"], float)
+            (line,) = ax.plot(x, y, color=f"C{color}", lw=1.5, marker="o" if len(x) < 3 else None)
+            ax.fill_between(x, y - sd, y + sd, color=f"C{color}", alpha=0.2, lw=0)
+            legend.setdefault(METHODS[m], line)
+            if m == "sd_star":  # its goal space differs per panel, so it gets its own legend
+                ax.legend([line], [f"SD* ({s['goal_space']})"], fontsize=7, loc="best")
+        ax.set_title(f"{robot}: {task}")
+        ax.set_xlabel("environment samples")
+        ax.set_ylabel(metric)
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: _fmt_samples(v)))
+        ax.grid(alpha=0.3)
+    for ax in axes[len(panels) :]:
+        ax.set_visible(False)
+    order = [d for d in METHODS.values() if d in legend]
+    fig.legend(
+        [legend[d] for d in order], order, loc="lower center", ncol=len(order), frameon=False
+    )
+    fig.tight_layout(rect=(0, 0.6 / (3.2 * nrows + 0.7), 1, 1))
+    fig.savefig(path, dpi=110)
+
+
+def report(
+    paths: str | Path | Iterable[str | Path],
+    out_dir: str | Path,
+    metric: str = "return",
+    at_samples: float | None = None,
+    *,
+    plot: bool = True,
+) -> dict:
+    """Writes table.md, summary.json and (with `plot`) curves.png to out_dir for the runs at or
+    below `paths`; "final" is the last evaluation, or the one whose samples are nearest to
+    `at_samples`. Returns {"table", "curves", "summary": paths (curves None without plot),
+    "groups": number of (robot, task, method) groups}."""
+    if metric not in METRICS:
+        raise ValueError(f"metric {metric!r} is not one of {list(METRICS)}")
+    paths = [paths] if isinstance(paths, str | Path) else list(paths)
+    runs = [r for d in find_runs(paths) if (r := _read_run(d, metric)) is not None]
+    if not runs:
+        raise ValueError(
+            f"no run directories (config.json + evaluations.jsonl with evaluations) "
+            f"at or below {[str(p) for p in paths]}"
+        )
+    # SD*'s goal spaces are separate groups until the best one is picked
+    segs: dict[tuple, list[tuple]] = {}
+    for r in runs:
+        spaces = r["spaces"] if r["method"] == "sd_star" else [None] * len(r["seeds"])
+        for gs in dict.fromkeys(spaces):
+            cols = [i for i, s in enumerate(spaces) if s == gs]
+            segs.setdefault((r["robot"], r["task"], r["method"], gs), []).append(
+                (r["dir"], r["samples"], r["values"][:, cols], [r["seeds"][i] for i in cols])
+            )
+    results: dict[str, dict[str, dict[str, dict]]] = {}
+    sweep: dict[str, dict[str, list[dict]]] = {}
+    for key, group in segs.items():
+        robot, task, method, gs = key
+        stats = _pool(key, group, at_samples)
+        by_m = results.setdefault(robot, {}).setdefault(task, {})
+        if method != "sd_star":
+            by_m[method] = stats
+            continue
+        entries = sweep.setdefault(robot, {}).setdefault(task, [])
+        entries.append({"goal_space": gs, **stats})
+        entries.sort(key=_rank)
+        by_m["sd_star"] = entries[0]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table, summary, curves = out_dir / "table.md", out_dir / "summary.json", out_dir / "curves.png"
+    table.write_text(_table(results, sweep, metric, at_samples))
+    summary.write_text(json.dumps({**results, "sd_star_sweep": sweep}, indent=1))
+    if plot:  # last, so a missing matplotlib still leaves the table and summary
+        _plot(results, metric, curves)
+    return {
+        "table": table,
+        "curves": curves if plot else None,
+        "summary": summary,
+        "groups": sum(len(by_m) for tasks in results.values() for by_m in tasks.values()),
+    }

@@ -1,0 +1,217 @@
+"""hsdjax.train.report on hand-written run directories with hand-computed numbers."""
+
+import json
+import math
+
+import pytest
+
+from hsdjax.train.report import report
+
+E = 2  # evaluation episodes per run: only the lists' shape matters to the report
+
+
+def write_run(d, method, runs, evals, robot="walker", task="hurdles", score=None):
+    """runs: [(seed, goal_space)]; evals: [(samples, [return_mean per run])]; score: a function
+    of the return giving score_mean (default: return / 100)."""
+    d.mkdir(parents=True)
+    cfg = {
+        "robot": robot,
+        "task": task,
+        "method": method,
+        "runs": [{"seed": s, "goal_space": g} for s, g in runs],
+    }
+    (d / "config.json").write_text(json.dumps(cfg))
+    lines = []
+    for it, (samples, rets) in enumerate(evals):
+        scores = [score(r) if score else r / 100 for r in rets]
+        lines.append(
+            json.dumps(
+                {
+                    "iteration": it,
+                    "samples": samples,
+                    "return_mean": rets,
+                    "score_mean": scores,
+                    "return": [[r] * E for r in rets],
+                    "score": [[s] * E for s in scores],
+                }
+            )
+        )
+    (d / "evaluations.jsonl").write_text("".join(line + "\n" for line in lines))
+    return d
+
+
+def seeds(*ss):
+    return [(s, None) for s in ss]
+
+
+def summary_of(out):
+    return json.loads((out / "summary.json").read_text())
+
+
+def table_rows(out):
+    """{row label: [cells]} of every table row in table.md (sweep rows included)."""
+    rows = {}
+    for line in (out / "table.md").read_text().splitlines():
+        if line.startswith("| ") and not line.startswith("| Method") and "Goal space" not in line:
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_mean_and_population_std_over_seeds(tmp_path):
+    write_run(
+        tmp_path / "runs" / "a",
+        "hsd3",
+        seeds(0, 1, 2),
+        [(1000, [1.0, 2.0, 3.0]), (2000, [2.0, 4.0, 9.0])],
+    )
+    out = tmp_path / "out"
+    res = report([tmp_path / "runs"], out, plot=False)
+    assert res["groups"] == 1 and res["curves"] is None and res["table"] == out / "table.md"
+    s = summary_of(out)["walker"]["hurdles"]["hsd3"]
+    assert s["final_mean"] == pytest.approx(5.0)
+    assert s["final_std"] == pytest.approx(math.sqrt(26 / 3))  # ddof=0
+    assert s["seeds"] == [0, 1, 2] and s["n"] == 3 and s["samples"] == 2000
+    assert s["curve"]["samples"] == [1000, 2000]
+    assert s["curve"]["mean"] == pytest.approx([2.0, 5.0])
+    assert s["curve"]["std"] == pytest.approx([math.sqrt(2 / 3), math.sqrt(26 / 3)])
+    assert table_rows(out)["HSD-3"] == ["**5.00 ± 2.94 (3)**"]
+    assert "final = last evaluation" in (out / "table.md").read_text()
+
+    report(tmp_path / "runs" / "a", out, metric="score", plot=False)
+    s = summary_of(out)["walker"]["hurdles"]["hsd3"]
+    assert s["final_mean"] == pytest.approx(0.05)
+    assert s["final_std"] == pytest.approx(math.sqrt(26 / 3) / 100)
+
+
+def test_pooling_two_directories_on_common_samples(tmp_path):
+    write_run(
+        tmp_path / "r1",
+        "sd",
+        seeds(0, 1),
+        [(1000, [1.0, 3.0]), (2000, [2.0, 4.0]), (3000, [100.0, 100.0])],
+    )
+    write_run(tmp_path / "r2", "sd", seeds(2), [(1000, [5.0]), (2000, [9.0]), (2500, [-100.0])])
+    out = tmp_path / "out"
+    res = report([tmp_path / "r1", tmp_path / "r2"], out, plot=False)
+    assert res["groups"] == 1
+    s = summary_of(out)["walker"]["hurdles"]["sd"]
+    assert s["curve"]["samples"] == [1000, 2000] and s["samples"] == 2000
+    assert sorted(s["seeds"]) == [0, 1, 2] and s["n"] == 3
+    assert s["curve"]["mean"] == pytest.approx([3.0, 5.0])
+    assert s["final_std"] == pytest.approx(math.sqrt(26 / 3))  # seeds 2, 4, 9
+
+    write_run(tmp_path / "r3", "sd", seeds(3), [(1500, [1.0])])
+    with pytest.raises(ValueError, match="share no evaluation"):
+        report(tmp_path, tmp_path / "out2", plot=False)
+
+
+def sd_star_sweep(d):
+    # goal spaces at 1000 / 2000 samples: a 6 -> 3, b 1 -> 7 (seeds 6, 8), c 2 -> 5
+    return write_run(
+        d,
+        "sd_star",
+        [(0, "a"), (1, "a"), (0, "b"), (1, "b"), (0, "c")],
+        [(1000, [5.0, 7.0, 1.0, 1.0, 2.0]), (2000, [2.0, 4.0, 6.0, 8.0, 5.0])],
+    )
+
+
+def test_sd_star_picks_best_goal_space_and_lists_sweep(tmp_path):
+    sd_star_sweep(tmp_path / "star")
+    out = tmp_path / "out"
+    assert report(tmp_path / "star", out, plot=False)["groups"] == 1
+    summ = summary_of(out)
+    s = summ["walker"]["hurdles"]["sd_star"]
+    assert s["goal_space"] == "b" and s["seeds"] == [0, 1]
+    assert s["final_mean"] == pytest.approx(7.0) and s["final_std"] == pytest.approx(1.0)
+    sweep = summ["sd_star_sweep"]["walker"]["hurdles"]
+    assert [e["goal_space"] for e in sweep] == ["b", "c", "a"]
+    assert [e["final_mean"] for e in sweep] == pytest.approx([7.0, 5.0, 3.0])
+    rows = table_rows(out)
+    assert rows["SD*"] == ["**7.00 ± 1.00 (2)**"]
+    assert rows["b"] == ["**7.00 ± 1.00 (2)**"] and rows["c"] == ["5.00 ± 0.00 (1)"]
+    text = (out / "table.md").read_text()
+    assert text.index("| b |") < text.index("| c |") < text.index("| a |")
+
+    # after 1000 samples "a" leads
+    report(tmp_path / "star", out, at_samples=900, plot=False)
+    s = summary_of(out)["walker"]["hurdles"]["sd_star"]
+    assert s["goal_space"] == "a" and s["final_mean"] == pytest.approx(6.0)
+
+
+def test_at_samples_picks_nearest_evaluation(tmp_path):
+    write_run(
+        tmp_path / "r",
+        "sac",
+        seeds(0, 1),
+        [(1000, [1.0, 1.0]), (2000, [2.0, 4.0]), (3000, [10.0, 20.0])],
+    )
+    out = tmp_path / "out"
+    report(tmp_path, out, at_samples=2400, plot=False)
+    s = summary_of(out)["walker"]["hurdles"]["sac"]
+    assert s["samples"] == 2000 and s["final_mean"] == pytest.approx(3.0)
+    assert s["curve"]["samples"] == [1000, 2000, 3000]  # the curve is still whole
+    assert "at ~2.4k samples" in (out / "table.md").read_text()
+    report(tmp_path, out, at_samples=2600, plot=False)
+    assert summary_of(out)["walker"]["hurdles"]["sac"]["final_mean"] == pytest.approx(15.0)
+
+
+def test_table_bold_best_dash_missing_and_row_order(tmp_path):
+    # the SAC directory sorts first, the table still lists HSD-3 first
+    write_run(tmp_path / "a_sac", "sac", seeds(0, 1), [(1000, [10.0, 20.0])])
+    write_run(tmp_path / "b_hsd3", "hsd3", seeds(0, 1), [(1000, [2.0, 4.0])])
+    write_run(tmp_path / "c_hsd3", "hsd3", seeds(0), [(1000, [0.5])], task="limbo")
+    write_run(tmp_path / "d_ant", "sac", seeds(0), [(1000, [1.0])], robot="ant")
+    out = tmp_path / "out"
+    assert report(tmp_path, out, plot=False)["groups"] == 4
+    text = (out / "table.md").read_text()
+    walker = text[text.index("## walker") : text.index("## ant")]
+    assert "| Method | hurdles | limbo |" in walker
+    assert walker.index("| HSD-3 |") < walker.index("| SAC |")
+    assert "| HSD-3 | 3.00 ± 1.00 (2) | **0.500 ± 0.000 (1)** |" in walker
+    assert "| SAC | **15.0 ± 5.0 (2)** | – |" in walker
+    assert "| SAC | **1.00 ± 0.00 (1)** |" in text[text.index("## ant") :]
+    assert "ddof=0" in text and "std across seeds" in text
+
+
+def test_errors(tmp_path):
+    write_run(tmp_path / "ok", "hsd3", seeds(0), [(1000, [1.0])])
+    with pytest.raises(ValueError, match=r"'bogus'.*'return'.*'score'"):
+        report(tmp_path, tmp_path / "out", metric="bogus")
+    with pytest.raises(ValueError, match="no run directories.*empty"):
+        (tmp_path / "empty").mkdir()
+        report(tmp_path / "empty", tmp_path / "out")
+
+    bad = write_run(tmp_path / "mismatch", "hsd3", seeds(0, 1), [(1000, [1.0, 2.0])])
+    rec = json.loads((bad / "evaluations.jsonl").read_text())
+    rec["score"] = [[0.0] * E]  # one run's episodes, config.json lists two
+    (bad / "evaluations.jsonl").write_text(json.dumps(rec) + "\n")
+    with pytest.raises(ValueError, match=r"mismatch.evaluations\.jsonl:1.*'score'.*2 runs"):
+        report(bad, tmp_path / "out", plot=False)
+
+    broken = write_run(tmp_path / "broken", "hsd3", seeds(0), [(1000, [1.0])])
+    with open(broken / "evaluations.jsonl", "a") as f:
+        f.write('{"iteration": 1, "samples": 20\n')
+    with pytest.raises(ValueError, match=r"broken.evaluations\.jsonl:2: malformed"):
+        report(broken, tmp_path / "out", plot=False)
+
+
+def test_empty_evaluations_skipped_with_warning(tmp_path):
+    write_run(tmp_path / "ok", "hsd3", seeds(0), [(1000, [1.0])])
+    write_run(tmp_path / "fresh", "sac", seeds(0), [])
+    with pytest.warns(UserWarning, match="no evaluations"):
+        res = report(tmp_path, tmp_path / "out", plot=False)
+    assert res["groups"] == 1 and "sac" not in summary_of(tmp_path / "out")["walker"]["hurdles"]
+
+
+def test_curves_png(tmp_path):
+    pytest.importorskip("matplotlib")
+    sd_star_sweep(tmp_path / "star")
+    write_run(tmp_path / "hsd3", "hsd3", seeds(0, 1), [(1000, [1.0, 2.0]), (2000, [3.0, 5.0])])
+    for i, task in enumerate(("limbo", "stairs", "gaps", "goals")):
+        write_run(tmp_path / f"sac{i}", "sac", seeds(0), [(10**6, [1.0])], task=task)
+    write_run(tmp_path / "ant", "hsd3", seeds(0), [(2 * 10**6, [1.0])], robot="ant")
+    res = report(tmp_path, tmp_path / "out")
+    data = res["curves"].read_bytes()
+    assert res["curves"] == tmp_path / "out" / "curves.png"
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
