@@ -1,0 +1,726 @@
+"""The flat SAC baseline on a benchmark task (reference 5.4, appendix E), one seed.
+
+One SAC agent (`hsdjax.agents.sac`, D2RL networks: a tanh-Gaussian policy and a twin critic)
+acts in the robot's native action space on the high-level observation concat[task S^+, S^p]
+(`agents.hierarchy.high_level_observation`, the same input as HSD-3's high level) and learns
+from the sparse task reward. Same structure as `hsdjax.train.hsd3`: `make_trainer(config)`
+returns a `FlatSACTrainer` of pure, jittable functions (`init`, `chunk`, `evaluate_from`; no
+host round-trips, vmappable over independent runs), plus cached compiled helpers and the `train`
+driver for single runs.
+
+One iteration, all inside `lax.scan`:
+  `steps_per_iter` times: N vmapped task environments take one control step each, with actions
+  drawn uniformly from [-1, 1]^|A| while fewer than `warmup_samples` environment steps were
+  taken (checked at the iteration's start), else sampled from the policy. Every step is one
+  transition in the on-device replay (`hsdjax.replay`):
+      obs      = observation the action was taken in
+      action   = the action taken, in [-1, 1]^|A|
+      reward   = task reward (fall penalty -1 included; non-finite -> 0)
+                 + forward_bonus * torso x velocity after the step (0 on a physics error)
+      next_obs = the env's `next_obs` (the state reached, before any reset, so a time-limit end
+                 bootstraps from the true successor)
+      terminal = the env's `terminal` (a fall, a physics error or a task end): no bootstrap;
+                 a time-limit end is done but not terminal
+  Diagnostic fields next to `sac.BATCH_KEYS` (not read by the updates): `task_reward` (the
+  unshaped reward), `t` (the global environment step index of obs) and `env` (its index).
+  Then `updates_per_iter` SAC updates (`SAC.multi_update`) on uniform batches, once
+  `warmup_samples` steps were collected (the published `warmup_samples` = `randexp_samples`).
+
+Forward shaping (`forward_bonus`, default 0: the published baseline has none; appendix A notes
+that a simple forward reward helps flat agents on the locomotion tasks). The velocity is the x
+velocity of the robot's root joint (the torso's): the Walker's `rootx` slide joint (qvel[1]; qvel[0]
+is `rootz`), the Humanoid's free joint (qvel[0], world frame), read from the step's `next_obs`
+(S^p holds qvel). Shaping only changes the rewards stored in replay: every `train/*` reward,
+return and score metric and every evaluation use the unshaped task reward.
+
+Evaluation (appendix E): `eval_episodes` episodes (50) with the deterministic policy (tanh of its
+mean), from the same fixed seeds as `hsdjax.train.hsd3` (episode e resets with
+fold_in(PRNGKey(EVAL_SEED), e)), so every method is evaluated on identical episodes. Per episode:
+`return` (the sum of task rewards), `score` (`info["episode_score"]` at the episode's end) and
+`length`.
+
+Presets. The dataclass defaults are the published walker_sac config (hsd3 `config/agent/sac.yaml`
+and `walker_sac.yaml`: Adam lr 3e-4 for policy and critic, temperature lr 1e-4, alpha0 0.1,
+batch 256, 50 updates every 50 samples, 1000 warm-up / random samples, replay 10^6, 10^7
+samples). `paper` follows appendix E instead ("Baseline runs use a learning rate of 0.003 for
+neural networks and an initial temperature of 0.1": policy and critic lr 3e-3, 10x the published
+config; the appendix names no temperature learning rate, so it keeps the published 1e-4) with
+the published sizes per robot (Humanoid: `humanoid_sac.yaml`, 5 environments, batch 512, 50
+updates per 500 samples, 10^4 warm-up, replay 2 * 10^6) and the budgets of `hsd3`'s `paper`
+preset (5 * 10^6 Walker samples, 5 * 10^7 Humanoid) for like-for-like comparisons.
+
+Not implemented here (as in `hsd3`): checkpointing / resume (`FlatSACTrainState` is a pytree
+that `checkpoint.Checkpointer` could save) and data parallelism over several devices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from hsdjax import envs as envs_lib
+from hsdjax import replay
+from hsdjax.agents import hierarchy as hier
+from hsdjax.agents import sac as sac_lib
+from hsdjax.train.config_checks import check_dtypes, check_ints
+from hsdjax.train.hsd3 import EVAL_SEED, FAST_COMPILE, eval_summary
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class FlatSACConfig:
+    """Everything that defines a flat SAC run; `preset` gives the named ones.
+
+    An iteration is `steps_per_iter` control steps of `num_envs` environments followed by
+    `updates_per_iter` SAC updates on batches of `batch_size`; `iterations` of them make the run.
+    """
+
+    robot: str = "walker"
+    task: str = "hurdles"
+    preset: str = "custom"
+    num_envs: int = 1
+    steps_per_iter: int = 50
+    updates_per_iter: int = 50
+    batch_size: int = 256
+    iterations: int = 200_000
+    warmup_samples: int = 1_000
+    buffer_size: int = 1_000_000
+    storage_dtype: str = "float32"
+    hidden: int = 256
+    depth: int = 4
+    discount: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 1e-4
+    init_alpha: float = 0.1
+    target_entropy: float | None = None  # None: -|A|
+    forward_bonus: float = 0.0  # reward += forward_bonus * torso x velocity (training only)
+    matmul_dtype: str = "float32"
+    env_overrides: tuple[tuple[str, Any], ...] = ()  # e.g. (("episode_length", 200),)
+    refresh_period: int = 8  # steps between refreshes of cached resets (0: never refresh)
+    chunk_iterations: int = 100  # iterations per compiled call (logging granularity)
+    eval_every: int = 1000  # iterations between evaluations (0: only at the end)
+    eval_episodes: int = 50
+    seed: int = 0
+
+    @property
+    def samples_per_iter(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def total_samples(self) -> int:
+        return self.samples_per_iter * self.iterations
+
+    def agent_config(self) -> sac_lib.SACConfig:
+        return sac_lib.SACConfig(
+            discount=self.discount, tau=self.tau, actor_lr=self.actor_lr,
+            critic_lr=self.critic_lr, alpha_lr=self.alpha_lr, init_alpha=self.init_alpha,
+            target_entropy=self.target_entropy, hidden=self.hidden, depth=self.depth,
+            matmul_dtype=None if self.matmul_dtype == "float32" else jnp.bfloat16,
+        )  # fmt: skip
+
+    def validate(self) -> None:
+        if self.robot not in envs_lib.ROBOTS:
+            raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+        if self.task not in envs_lib.BENCHMARK_TASKS:
+            raise ValueError(
+                f"unknown task {self.task!r}; valid tasks: {list(envs_lib.BENCHMARK_TASKS)}"
+            )
+        positive = [
+            "num_envs", "steps_per_iter", "updates_per_iter", "batch_size", "iterations",
+            "buffer_size", "hidden", "depth", "chunk_iterations", "eval_episodes",
+        ]  # fmt: skip
+        check_ints(self, positive, 1)
+        check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size={self.batch_size} exceeds buffer_size={self.buffer_size}")
+        if self.num_envs > self.buffer_size:
+            raise ValueError(
+                f"one step stores num_envs={self.num_envs} transitions, more than "
+                f"buffer_size={self.buffer_size}"
+            )
+        for name in ("discount", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha",
+                     "forward_bonus"):  # fmt: skip
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ValueError(f"{name}={value!r} must be a number")
+        if not math.isfinite(self.forward_bonus):
+            raise ValueError(f"forward_bonus={self.forward_bonus!r} must be finite")
+        te = self.target_entropy
+        if te is not None and (isinstance(te, bool) or not isinstance(te, int | float)):
+            raise ValueError(f"target_entropy={te!r} must be None or a number")
+        try:
+            overrides = dict(self.env_overrides)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"env_overrides={self.env_overrides!r} must be (name, value) pairs"
+            ) from None
+        if not all(isinstance(k, str) for k in overrides):
+            raise ValueError(f"env_overrides={self.env_overrides!r}: names must be strings")
+        check_dtypes(self)
+        self.agent_config()  # SACConfig checks learning rates, temperature, discount, tau
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["env_overrides"] = dict(self.env_overrides)
+        return d
+
+
+def _preset(name: str, robot: str, task: str) -> FlatSACConfig:
+    walker = robot == "walker"
+    base = dict(robot=robot, task=task, preset=name)
+    if name == "paper":
+        # Appendix E: "a learning rate of 0.003 for neural networks and an initial temperature of
+        # 0.1" (the published config: 3e-4, FlatSACConfig's default; the temperature keeps the
+        # published lr 1e-4, the appendix names none). Sizes per robot as published (reference
+        # 5.4); budgets as hsd3's paper preset (Walker 5 * 10^6 samples, Humanoid 5 * 10^7),
+        # evaluations every 5 * 10^4 / 2 * 10^5 samples as published.
+        base.update(actor_lr=3e-3, critic_lr=3e-3, init_alpha=0.1)
+        if walker:
+            return FlatSACConfig(
+                **base, num_envs=1, steps_per_iter=50, updates_per_iter=50, batch_size=256,
+                iterations=100_000, warmup_samples=1_000, buffer_size=1_000_000,
+                chunk_iterations=100, eval_every=1000,
+            )  # fmt: skip
+        return FlatSACConfig(
+            **base, num_envs=5, steps_per_iter=100, updates_per_iter=50, batch_size=512,
+            iterations=100_000, warmup_samples=10_000, buffer_size=2_000_000,
+            chunk_iterations=20, eval_every=400,
+        )  # fmt: skip
+    if name == "parallel":
+        # GPU: 64 environments per iteration with the published updates-per-sample ratio
+        # (Walker 1, Humanoid 0.1) and batch sizes, about the paper preset's samples; the
+        # published learning rates (the defaults).
+        if walker:
+            return FlatSACConfig(
+                **base, num_envs=64, steps_per_iter=1, updates_per_iter=64, batch_size=256,
+                iterations=78_125, warmup_samples=10_000, buffer_size=1_000_000,
+                chunk_iterations=250, eval_every=1500,
+            )  # fmt: skip
+        return FlatSACConfig(
+            **base, num_envs=64, steps_per_iter=8, updates_per_iter=50, batch_size=512,
+            iterations=97_656, warmup_samples=10_000, buffer_size=2_000_000,
+            chunk_iterations=25, eval_every=400,
+        )  # fmt: skip
+    if name == "smoke":
+        # Tiny, for CPUs and tests: every stage runs (warm-up is the first two iterations),
+        # nothing is learned.
+        return FlatSACConfig(
+            **base, num_envs=2, steps_per_iter=4, updates_per_iter=2, batch_size=16,
+            iterations=6, warmup_samples=16, buffer_size=512, hidden=16,
+            chunk_iterations=3, eval_every=3, eval_episodes=2, refresh_period=0,
+            env_overrides=(("episode_length", 20),),
+        )  # fmt: skip
+    raise ValueError(f"unknown preset {name!r}; valid presets: {list(PRESET_NAMES)}")
+
+
+PRESET_NAMES = ("paper", "parallel", "smoke")
+
+
+def preset(name: str, robot: str = "walker", task: str = "hurdles", **overrides) -> FlatSACConfig:
+    """A named preset for `robot` on `task`, with field overrides; validated."""
+    config = _preset(name, robot, task)
+    valid = [f.name for f in dataclasses.fields(config)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown config field(s) {unknown}; valid fields: {valid}")
+    config = dataclasses.replace(config, **overrides)
+    config.validate()
+    return config
+
+
+# ------------------------------------------------------------------------------------------------
+# State
+
+
+@struct.dataclass
+class FlatSACTrainState:
+    agent: sac_lib.SACState
+    replay: replay.ReplayState
+    envs: envs_lib.State  # batched over num_envs
+    episode_return: Array  # (N,) running sum of task rewards of the current episodes
+    key: Array
+    iteration: Array  # int32
+    samples: Array  # int32 environment steps taken so far (all environments)
+
+
+def _nan_to_zero(x: Array) -> Array:
+    return jnp.where(jnp.isfinite(x), x, 0.0)
+
+
+def forward_velocity_index(robot) -> int:
+    """Index in S^p of the root joint's x velocity (the torso's forward velocity).
+
+    S^p = concat[qpos without the global position, qvel, contact forces]; the x velocity is the
+    dof of the root body's x slide joint (Walker `rootx`) or the first dof of its free joint
+    (Humanoid, world-frame linear velocity).
+    """
+    m = robot.mj_model
+    root = int(robot.body_ids[0])
+    for j in range(m.njnt):
+        if m.jnt_bodyid[j] != root:
+            continue
+        kind = m.jnt_type[j]
+        if kind == mujoco.mjtJoint.mjJNT_FREE or (
+            kind == mujoco.mjtJoint.mjJNT_SLIDE and np.allclose(m.jnt_axis[j], (1.0, 0.0, 0.0))
+        ):
+            return len(robot.proprio_qpos) + int(m.jnt_dofadr[j])
+    raise ValueError(f"the {robot.name}'s root body has no x slide or free joint")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FlatSACTrainer:
+    """The pure functions of a flat SAC run (all jittable, vmappable over runs); built by
+    `make_trainer`. Compiled versions (once per trainer and argument shapes) are the `*_jit`
+    cached properties and the `*_call` / `run_evaluation` helpers."""
+
+    config: FlatSACConfig
+    env: envs_lib.RobotEnv
+    agent: sac_lib.SAC
+    compiler_options: tuple[tuple[str, Any], ...] = ()  # XLA options for every compilation
+
+    @property
+    def obs_size(self) -> int:
+        return self.env.spec.extra_size + self.env.spec.proprio_size
+
+    @property
+    def action_size(self) -> int:
+        return self.env.spec.action_size
+
+    @property
+    def episode_length(self) -> int:
+        return int(self.env.config.episode_length)
+
+    @functools.cached_property
+    def velocity_index(self) -> int:
+        """Where S^p holds the torso's x velocity (`forward_velocity_index`)."""
+        return forward_velocity_index(self.env.robot)
+
+    # -- init ----------------------------------------------------------------------------------
+
+    def reset_envs(self, keys: Array) -> envs_lib.State:
+        """vmapped env.reset over keys (E, 2)."""
+        return jax.vmap(self.env.reset)(keys)
+
+    def transition_example(self) -> dict:
+        f = jax.ShapeDtypeStruct
+        o = self.obs_size
+        return {
+            "obs": f((o,), jnp.float32),
+            "action": f((self.action_size,), jnp.float32),
+            "reward": f((), jnp.float32),
+            "next_obs": f((o,), jnp.float32),
+            "terminal": f((), jnp.float32),
+            # diagnostics (not read by the updates)
+            "task_reward": f((), jnp.float32),
+            "t": f((), jnp.int32),
+            "env": f((), jnp.int32),
+        }
+
+    def init_from_envs(self, key: Array, env_states: envs_lib.State) -> FlatSACTrainState:
+        """The initial state around already reset environments (jittable, no physics)."""
+        cfg = self.config
+        storage = jnp.float32 if cfg.storage_dtype == "float32" else jnp.bfloat16
+        k_agent, key = jax.random.split(key)
+        return FlatSACTrainState(
+            agent=self.agent.init(k_agent),
+            replay=replay.init(self.transition_example(), cfg.buffer_size, storage),
+            envs=env_states,
+            episode_return=jnp.zeros((cfg.num_envs,), jnp.float32),
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            samples=jnp.zeros((), jnp.int32),
+        )
+
+    def env_keys(self, key: Array) -> Array:
+        return jax.random.split(jax.random.fold_in(key, 1), self.config.num_envs)
+
+    def init(self, key: Array) -> FlatSACTrainState:
+        """Pure init: reset the training environments, fresh agent, empty replay."""
+        return self.init_from_envs(key, self.reset_envs(self.env_keys(key)))
+
+    # -- acting --------------------------------------------------------------------------------
+
+    def shaping(self, nxt: envs_lib.State) -> Array:
+        """forward_bonus * torso x velocity after the step, (N,); 0 on a physics error."""
+        if not self.config.forward_bonus:
+            return jnp.zeros_like(nxt.reward)
+        velocity = nxt.next_obs.proprio[..., self.velocity_index]
+        bonus = jnp.float32(self.config.forward_bonus) * velocity
+        return jnp.where(nxt.info["physics_error"] > 0, 0.0, _nan_to_zero(bonus))
+
+    def _env_step(self, carry, t: Array):
+        """One control step of all training environments; every step is stored."""
+        cfg = self.config
+        states, rb, ep_ret, key, actor_params, warm = carry
+        n = cfg.num_envs
+        key, k_act, k_rand, k_ref = jax.random.split(key, 4)
+        obs = hier.high_level_observation(states.obs)
+        random_action = jax.random.uniform(k_rand, (n, self.action_size), minval=-1.0, maxval=1.0)
+        action = jnp.where(warm, random_action, self.agent.act(actor_params, obs, k_act))
+        nxt = jax.vmap(self.env.step)(states, action)
+        task_reward = _nan_to_zero(nxt.reward).astype(jnp.float32)
+        bonus = self.shaping(nxt)
+        transitions = {
+            "obs": obs,
+            "action": action,
+            "reward": task_reward + bonus,
+            "next_obs": hier.high_level_observation(nxt.next_obs),
+            "terminal": nxt.terminal.astype(jnp.float32),
+            "task_reward": task_reward,
+            "t": jnp.full((n,), t, jnp.int32),
+            "env": jnp.arange(n, dtype=jnp.int32),
+        }
+        rb = replay.add(rb, transitions)
+
+        done = nxt.done > 0
+        ep_ret = ep_ret + task_reward
+        stats = {
+            "reward": jnp.sum(task_reward),
+            "forward_bonus": jnp.sum(bonus),
+            "episodes": jnp.sum(done),
+            "episode_return": jnp.sum(jnp.where(done, ep_ret, 0.0)),
+            "episode_score": jnp.sum(jnp.where(done, nxt.info["episode_score"], 0.0)),
+            "falls": jnp.sum(nxt.info["fallen"]),
+            "terminals": jnp.sum(nxt.terminal),
+            "physics_errors": jnp.sum(nxt.info["physics_error"]),
+        }
+        ep_ret = jnp.where(done, 0.0, ep_ret)
+        if cfg.refresh_period:
+            nxt = jax.lax.cond(
+                t % cfg.refresh_period == cfg.refresh_period - 1,
+                lambda s: envs_lib.refresh_initial_states(
+                    self.env, s, k_ref, max(1, cfg.num_envs // 4)
+                ),
+                lambda s: s,
+                nxt,
+            )
+        return (nxt, rb, ep_ret, key, actor_params, warm), stats
+
+    # -- one iteration -------------------------------------------------------------------------
+
+    def collect(self, ts: FlatSACTrainState) -> tuple[FlatSACTrainState, dict]:
+        cfg = self.config
+        warm = ts.samples < cfg.warmup_samples
+        key, k_collect = jax.random.split(ts.key)
+        carry = (ts.envs, ts.replay, ts.episode_return, k_collect, ts.agent.actor_params, warm)
+        t0 = ts.iteration * cfg.steps_per_iter
+        carry, stats = jax.lax.scan(self._env_step, carry, t0 + jnp.arange(cfg.steps_per_iter))
+        envs, rb, ep_ret, _, _, _ = carry
+        ts = ts.replace(
+            envs=envs, replay=rb, episode_return=ep_ret, key=key,
+            samples=ts.samples + cfg.samples_per_iter,
+        )  # fmt: skip
+        return ts, jax.tree.map(jnp.sum, stats)
+
+    def learn(self, ts: FlatSACTrainState) -> tuple[FlatSACTrainState, dict]:
+        """`updates_per_iter` SAC updates, skipped during warm-up (and on an empty replay)."""
+        cfg = self.config
+
+        def updates(ts: FlatSACTrainState):
+            key, k = jax.random.split(ts.key)
+            agent, metrics = self.agent.multi_update(
+                ts.agent, ts.replay, k, cfg.updates_per_iter, cfg.batch_size
+            )
+            metrics = {f"learn/{name}": v for name, v in metrics.items()}
+            return ts.replace(agent=agent, key=key), {**metrics, "learn/active": jnp.float32(1)}
+
+        def skip(ts: FlatSACTrainState):
+            shapes = jax.eval_shape(updates, ts)[1]
+            return ts, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        ready = (ts.samples >= cfg.warmup_samples) & (ts.replay.size > 0)
+        return jax.lax.cond(ready, updates, skip, ts)
+
+    def iteration(self, ts: FlatSACTrainState) -> tuple[FlatSACTrainState, dict]:
+        ts, collect_stats = self.collect(ts)
+        ts, learn_stats = self.learn(ts)
+        return ts.replace(iteration=ts.iteration + 1), {**collect_stats, **learn_stats}
+
+    def chunk(
+        self, ts: FlatSACTrainState, length: int | None = None
+    ) -> tuple[FlatSACTrainState, dict]:
+        """`length` (default `chunk_iterations`, static) iterations in one lax.scan.
+
+        Metrics: `train/*` over the chunk's steps (means per step, per finished episode, counts;
+        task rewards, unshaped), `learn/*` averaged over the iterations that updated.
+        """
+        length = self.config.chunk_iterations if length is None else length
+        ts, stats = jax.lax.scan(lambda s, _: self.iteration(s), ts, None, length=length)
+        steps = jnp.float32(length * self.config.samples_per_iter)
+        sums = {k: jnp.sum(stats[k]) for k in (
+            "reward", "forward_bonus", "episodes", "episode_return", "episode_score", "falls",
+            "terminals", "physics_errors",
+        )}  # fmt: skip
+        episodes = jnp.maximum(sums["episodes"], 1.0)
+        active = stats["learn/active"]
+        n_active = jnp.sum(active)
+        out = {
+            "train/reward_per_step": sums["reward"] / steps,
+            "train/forward_bonus_per_step": sums["forward_bonus"] / steps,
+            "train/episodes": sums["episodes"],
+            "train/episode_return_mean": sums["episode_return"] / episodes,
+            "train/episode_score_mean": sums["episode_score"] / episodes,
+            "train/falls": sums["falls"],
+            "train/terminals": sums["terminals"],
+            "train/physics_errors": sums["physics_errors"],
+            "learn/iterations": n_active,
+        }
+        for k, v in stats.items():
+            if k.startswith("learn/") and k != "learn/active":
+                out[k] = jnp.sum(v * active) / jnp.maximum(n_active, 1.0)
+        return ts, out
+
+    # -- evaluation ----------------------------------------------------------------------------
+
+    def eval_keys(self, num: int | None = None) -> Array:
+        """Reset keys of the evaluation episodes: episode e uses fold_in(PRNGKey(EVAL_SEED), e)
+        (`hsdjax.train.hsd3.EVAL_SEED`: the same episodes for every method)."""
+        num = self.config.eval_episodes if num is None else num
+        base = jax.random.PRNGKey(EVAL_SEED)
+        return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(num))
+
+    def eval_initial_states(self) -> envs_lib.State:
+        return self.reset_envs(self.eval_keys())
+
+    def evaluate_from(self, state, eval_states: envs_lib.State, key: Array) -> dict:
+        """Deterministic episodes (tanh of the policy mean) from `eval_states` (one per
+        environment) until done or the episode length: per-episode `return` (sum of task
+        rewards, no shaping), `score` (info["episode_score"] at the episode's end) and `length`.
+
+        `state` is a `FlatSACTrainState` or the actor parameters (`state.agent.actor_params`).
+        """
+        params = state.agent.actor_params if isinstance(state, FlatSACTrainState) else state
+        e = eval_states.reset.shape[0]
+        zeros = jnp.zeros((e,), jnp.float32)
+
+        def cond(carry):
+            t, _, active, *_ = carry
+            return (t < self.episode_length) & jnp.any(active)
+
+        def body(carry):
+            t, states, active, ret, score, length, key = carry
+            key, k = jax.random.split(key)
+            obs = hier.high_level_observation(states.obs)
+            action = self.agent.act(params, obs, k, deterministic=True)
+            nxt = jax.vmap(self.env.step)(states, action)
+            ret = ret + jnp.where(active, _nan_to_zero(nxt.reward), 0.0)
+            ended = active & (nxt.done > 0)
+            score = jnp.where(ended, nxt.info["episode_score"], score)
+            length = length + active.astype(jnp.int32)
+            return t + 1, nxt, active & ~ended, ret, score, length, key
+
+        init = (
+            jnp.zeros((), jnp.int32), eval_states, jnp.ones((e,), bool), zeros, zeros,
+            jnp.zeros((e,), jnp.int32), key,
+        )  # fmt: skip
+        _, _, _, ret, score, length, _ = jax.lax.while_loop(cond, body, init)
+        return {"return": ret, "score": score, "length": length}
+
+    def evaluate(self, state, key: Array) -> dict:
+        """Pure evaluation on the fixed seeds (resets included)."""
+        return self.evaluate_from(state, self.eval_initial_states(), key)
+
+    # -- compiled, cached (one compilation per trainer and argument shapes) ------------------
+
+    @functools.cached_property
+    def reset_jit(self):
+        return jax.jit(self.reset_envs)
+
+    @functools.cached_property
+    def init_from_envs_jit(self):
+        return jax.jit(self.init_from_envs)
+
+    @functools.cached_property
+    def chunk_jit(self):
+        return jax.jit(self.chunk, static_argnums=1, donate_argnums=0)
+
+    @functools.cached_property
+    def evaluate_from_jit(self):
+        return jax.jit(self.evaluate_from)
+
+    @functools.cached_property
+    def _compiled(self) -> dict:
+        return {}
+
+    def _call(self, name: str, jitted, args: tuple, static: tuple = ()):
+        """jitted(*args, *static) through an ahead-of-time executable compiled with
+        `compiler_options`, cached by name, static arguments and argument shapes."""
+        leaves, treedef = jax.tree.flatten(args)
+        shapes = tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
+        key = (name, static, treedef, shapes)
+        exe = self._compiled.get(key)
+        if exe is None:
+            options = dict(self.compiler_options) or None
+            exe = jitted.lower(*args, *static).compile(options)
+            self._compiled[key] = exe
+        return exe(*args)
+
+    def reset_call(self, keys: Array) -> envs_lib.State:
+        return self._call("reset", self.reset_jit, (keys,))
+
+    @functools.cached_property
+    def eval_states(self) -> envs_lib.State:
+        """The evaluation episodes' initial states, computed once (with `reset_call`, so a run
+        whose num_envs equals eval_episodes compiles the reset once)."""
+        return self.reset_call(self.eval_keys())
+
+    def init_state(self, key: Array) -> FlatSACTrainState:
+        """`init` through the compiled pieces; every leaf its own buffer (donation)."""
+        states = self.reset_call(self.env_keys(key))
+        ts = self._call("init", self.init_from_envs_jit, (key, states))
+        ts = jax.tree.map(jnp.copy, ts)
+        return jax.device_put(ts, jax.devices()[0])
+
+    def chunk_call(self, state: FlatSACTrainState, length: int | None = None):
+        """`chunk(state, length)` compiled (the state is donated)."""
+        length = self.config.chunk_iterations if length is None else length
+        return self._call("chunk", self.chunk_jit, (state,), (length,))
+
+    def run_evaluation(self, state, key: Array | None = None) -> dict[str, np.ndarray]:
+        """Evaluation on the fixed seeds (compiled once per trainer), as host numpy arrays;
+        `state` as in `evaluate_from` (only the actor parameters reach the program)."""
+        params = state.agent.actor_params if isinstance(state, FlatSACTrainState) else state
+        key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
+        args = (params, self.eval_states, key)
+        return jax.device_get(self._call("eval", self.evaluate_from_jit, args))
+
+
+def make_trainer(config: FlatSACConfig, compiler_options: dict | None = None) -> FlatSACTrainer:
+    """The run's pure functions; `compiler_options` (e.g. `FAST_COMPILE`) are passed to XLA for
+    the trainer's own compilations (`init_state`, `chunk_call`, `run_evaluation`)."""
+    config.validate()
+    env = envs_lib.make(config.robot, config.task, **dict(config.env_overrides))
+    obs_size = env.spec.extra_size + env.spec.proprio_size
+    agent = sac_lib.make_sac(obs_size, env.spec.action_size, config.agent_config())
+    options = tuple(sorted((compiler_options or {}).items()))
+    return FlatSACTrainer(config=config, env=env, agent=agent, compiler_options=options)
+
+
+def make_train(config: FlatSACConfig):
+    """(init_fn, chunk_fn, evaluate_fn), pure and jittable:
+
+    init_fn(key) -> FlatSACTrainState
+    chunk_fn(state) -> (state, metrics): `chunk_iterations` iterations in one lax.scan
+    evaluate_fn(state, key) -> {"return", "score", "length"}: (eval_episodes,) each,
+        the deterministic policy on the fixed evaluation seeds
+    """
+    trainer = make_trainer(config)
+    return trainer.init, trainer.chunk, trainer.evaluate
+
+
+# ------------------------------------------------------------------------------------------------
+# The driver
+
+
+@dataclasses.dataclass
+class FlatSACResult:
+    config: FlatSACConfig
+    state: FlatSACTrainState
+    evaluation: dict[str, np.ndarray] | None  # last evaluation, per episode
+    evaluations: list[dict]  # every evaluation's summary (iteration, samples, means)
+    out_dir: Path | None
+    wall_clock_s: float
+    trainer: FlatSACTrainer
+
+
+def train(
+    config: FlatSACConfig,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+    compiler_options: dict | None = None,
+) -> FlatSACResult:
+    """Runs flat SAC training (the same driver and outputs as `hsdjax.train.hsd3.train`).
+
+    With `out_dir`: config.json, metrics.jsonl (+ TensorBoard) through `RunLogger`, and
+    final_evaluation.json with the last evaluation's per-episode returns and scores. No
+    checkpoints are written (not implemented yet). `compiler_options`: see `make_trainer`.
+    """
+    from hsdjax.train import logging as run_logging
+
+    trainer = make_trainer(config, compiler_options)
+    out = Path(out_dir) if out_dir is not None else None
+    logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
+    state = trainer.init_state(jax.random.PRNGKey(config.seed))
+
+    t_start = time.perf_counter()
+    last_eval, evaluations, it = None, [], 0
+    while it < config.iterations:
+        length = min(config.chunk_iterations, config.iterations - it)
+        t0 = time.perf_counter()
+        state, stats = trainer.chunk_call(state, length)
+        stats = jax.device_get(stats)
+        dt = time.perf_counter() - t0
+        it = int(state.iteration)
+        record = {k: float(v) for k, v in stats.items()}
+        record.update(
+            iteration=it,
+            samples=int(state.samples),
+            chunk_s=dt,
+            env_steps_per_s=length * config.samples_per_iter / dt,
+            updates_per_s=length * config.updates_per_iter / dt,
+        )
+        bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
+        if bad:
+            record["nonfinite_metrics"] = ",".join(bad)
+        due_eval = (config.eval_every and it % config.eval_every < length) or (
+            it >= config.iterations
+        )
+        if due_eval:
+            key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
+            last_eval = trainer.run_evaluation(state.agent.actor_params, key)
+            summary = eval_summary(last_eval)
+            record.update(summary)
+            evaluations.append({"iteration": it, "samples": int(state.samples), **summary})
+        if logger is not None:
+            logger.log(record, done_iters=it, total_iters=config.iterations)
+        elif progress:
+            print(
+                f"iter {it}/{config.iterations} samples {record['samples']} "
+                f"{record['env_steps_per_s']:.0f} env steps/s "
+                f"reward/step {record['train/reward_per_step']:.4g}",
+                flush=True,
+            )
+    wall = time.perf_counter() - t_start
+    if out is not None:
+        if last_eval is not None:
+            (out / "final_evaluation.json").write_text(json.dumps({
+                "robot": config.robot, "task": config.task, "method": "sac",
+                "eval_seed": EVAL_SEED,
+                "return": np.asarray(last_eval["return"]).tolist(),
+                "score": np.asarray(last_eval["score"]).tolist(),
+                "length": np.asarray(last_eval["length"]).tolist(),
+                **eval_summary(last_eval),
+                "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
+            }, indent=1))  # fmt: skip
+        logger.close()
+    return FlatSACResult(config, state, last_eval, evaluations, out, wall, trainer)
+
+
+__all__ = [
+    "EVAL_SEED",
+    "FAST_COMPILE",
+    "FlatSACConfig",
+    "FlatSACResult",
+    "FlatSACTrainState",
+    "FlatSACTrainer",
+    "PRESET_NAMES",
+    "forward_velocity_index",
+    "make_train",
+    "make_trainer",
+    "preset",
+    "train",
+]

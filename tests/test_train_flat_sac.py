@@ -1,0 +1,281 @@
+"""The flat SAC baseline (reference 5.4) on the CPU: config checks, one smoke run of walker/hurdles
+with forward shaping (replay contents, the shaping term by hand, unshaped metrics), evaluation on
+the fixed seeds shared with HSD-3, and two independent runs under jax.vmap.
+
+Compiles a handful of small walker programs once for the module (the batched reset, the chunk,
+the evaluation rollout, an evaluation without shaping, the vmapped init and chunk); the smoke
+preset evaluates as many episodes as it trains environments, so the evaluation's initial states
+reuse the reset's compilation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hsdjax.robots import get_robot
+from hsdjax.train.flat_sac import (
+    EVAL_SEED,
+    FAST_COMPILE,
+    FlatSACConfig,
+    forward_velocity_index,
+    make_trainer,
+    preset,
+    train,
+)
+from hsdjax.train.hsd3 import HSD3Trainer
+
+BONUS = 0.5
+EXTRA = 3  # hurdles S^+: 3 numbers, first in the observation
+WALKER_QPOS = 8  # S^p starts with the walker's qpos without rootx (9 - 1) ...
+ROOTX_DOF = 1  # ... then qvel: rootz, rootx, rooty, legs; the torso's x velocity is qvel[1]
+EPISODE = 12  # episode length of the smoke run (the preset: 20): falls and time limits occur
+
+
+# -- configuration (nothing compiles) ----------------------------------------------------------
+
+
+def test_presets():
+    walker, humanoid = preset("paper"), preset("paper", robot="humanoid")
+    # Appendix E: lr 3e-3 for the networks, alpha0 0.1; the published sizes per robot.
+    assert (walker.actor_lr, walker.critic_lr, walker.init_alpha) == (3e-3, 3e-3, 0.1)
+    assert (walker.num_envs, walker.samples_per_iter, walker.updates_per_iter) == (1, 50, 50)
+    assert (walker.batch_size, walker.buffer_size, walker.warmup_samples) == (256, 10**6, 1000)
+    assert (humanoid.num_envs, humanoid.samples_per_iter, humanoid.batch_size) == (5, 500, 512)
+    assert (humanoid.buffer_size, humanoid.warmup_samples) == (2 * 10**6, 10**4)
+    assert walker.total_samples == 5 * 10**6 and humanoid.total_samples == 5 * 10**7
+    # The defaults are the published walker_sac config.
+    default = FlatSACConfig()
+    assert (default.actor_lr, default.alpha_lr, default.total_samples) == (3e-4, 1e-4, 10**7)
+    assert default.forward_bonus == 0.0 and default.hidden == 256 and default.depth == 4
+    assert preset("parallel").num_envs == 64
+    assert json.loads(json.dumps(preset("smoke").to_json()))["env_overrides"] == {
+        "episode_length": 20
+    }
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(name="nope"), "unknown preset 'nope'"),
+        (dict(robot="cheetah"), "unknown robot 'cheetah'"),
+        (dict(task="pretrain"), "unknown task 'pretrain'"),
+        (dict(nope=1), r"unknown config field\(s\) \['nope'\]"),
+        (dict(num_envs=-1), "num_envs=-1"),
+        (dict(batch_size=0), "batch_size=0"),
+        (dict(warmup_samples=-5), "warmup_samples=-5"),
+        (dict(iterations=2.5), "iterations=2.5"),
+        (dict(batch_size=64, buffer_size=32), "batch_size=64 exceeds buffer_size=32"),
+        (dict(storage_dtype="float16"), "storage_dtype='float16'"),
+        (dict(forward_bonus=math.inf), "forward_bonus=inf"),
+        (dict(actor_lr=-1.0), "actor_lr"),
+    ],
+)
+def test_config_errors_name_the_bad_value(kwargs, match):
+    kwargs = dict(kwargs)
+    name = kwargs.pop("name", "smoke")
+    with pytest.raises(ValueError, match=match):
+        preset(name, **kwargs)
+
+
+def test_make_trainer_validates_first():
+    with pytest.raises(ValueError, match="unknown task 'pretrain'"):
+        make_trainer(FlatSACConfig(task="pretrain"))
+    with pytest.raises(ValueError, match="buffer_size=8"):
+        make_trainer(FlatSACConfig(batch_size=16, buffer_size=8))
+
+
+def test_forward_velocity_index():
+    # S^p = [qpos without global position, qvel, forces]: Walker rootx is dof 1 (after rootz),
+    # the Humanoid's free joint starts at dof 0 (28 qpos - x, y = 26).
+    assert forward_velocity_index(get_robot("walker")) == WALKER_QPOS + ROOTX_DOF
+    assert forward_velocity_index(get_robot("humanoid")) == 26
+
+
+# -- a smoke run with shaping -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("flat_sac_run")
+    config = preset("smoke", forward_bonus=BONUS, env_overrides=(("episode_length", EPISODE),))
+    assert config.num_envs == config.eval_episodes  # one reset compilation for both
+    with contextlib.redirect_stdout(io.StringIO()):
+        result = train(config, out_dir=out, compiler_options=FAST_COMPILE)
+    return result, out
+
+
+def _rows(result) -> dict[str, np.ndarray]:
+    rb = result.state.replay
+    size = int(rb.size)
+    assert 0 < size < rb.capacity  # no wrap-around: rows are in insertion order
+    return {k: np.asarray(v)[:size] for k, v in rb.data.items()}
+
+
+def test_smoke_run_is_finite(run):
+    result, out = run
+    cfg = result.config
+    assert int(result.state.iteration) == cfg.iterations
+    assert int(result.state.samples) == cfg.total_samples == 48
+    assert int(result.state.replay.size) == cfg.total_samples  # every step is one transition
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [3, 6]
+    names = [
+        "train/reward_per_step", "train/episodes", "train/episode_return_mean",
+        "train/episode_score_mean", "train/falls", "train/terminals", "learn/iterations",
+        "learn/critic_loss", "learn/actor_loss", "learn/alpha", "learn/entropy", "learn/q_mean",
+        "eval/return_mean", "eval/score_mean",
+    ]  # fmt: skip
+    for r in records:
+        assert "nonfinite_metrics" not in r
+        assert set(names) <= set(r)
+        for k, v in r.items():
+            assert isinstance(v, int | float) and math.isfinite(v), (k, v)
+    # Warm-up is 16 samples = the first two iterations; the first updates after the second.
+    assert records[0]["learn/iterations"] == 2 and records[1]["learn/iterations"] == 3
+    assert records[-1]["learn/critic_loss"] > 0
+    for leaf in jax.tree.leaves(jax.device_get(result.state.agent)):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf))
+    final = json.loads((out / "final_evaluation.json").read_text())
+    assert len(final["return"]) == cfg.eval_episodes and final["eval_seed"] == EVAL_SEED
+
+
+def test_replay_holds_the_steps_in_order(run):
+    result, _ = run
+    n = result.config.num_envs
+    rows = _rows(result)
+    for name, x in rows.items():
+        if np.issubdtype(x.dtype, np.floating):
+            assert np.all(np.isfinite(x)), name
+    steps = result.config.total_samples // n
+    np.testing.assert_array_equal(rows["t"], np.repeat(np.arange(steps), n))
+    np.testing.assert_array_equal(rows["env"], np.tile(np.arange(n), steps))
+    assert np.all(np.abs(rows["action"]) <= 1.0)
+    # Within an episode, s' of one step is s of the next. A time-limit end (12 steps after the
+    # episode's start) is not terminal and keeps the true s' (bootstrapped), not the reset's
+    # observation; falls are terminal (task reward -1).
+    assert np.all(rows["task_reward"][rows["terminal"] > 0] == -1.0)
+    time_limits = 0
+    for e in range(n):
+        idx = np.flatnonzero(rows["env"] == e)
+        length = 0
+        for i, j in zip(idx[:-1], idx[1:], strict=True):
+            length += 1
+            if rows["terminal"][i] > 0:
+                length = 0
+            elif length == EPISODE:
+                length, time_limits = 0, time_limits + 1
+                assert not np.allclose(rows["next_obs"][i], rows["obs"][j], atol=1e-3)
+            else:
+                np.testing.assert_allclose(rows["next_obs"][i], rows["obs"][j], atol=1e-6)
+    assert time_limits >= 1 and np.any(rows["terminal"] > 0)
+
+
+def test_forward_bonus_by_hand(run):
+    result, out = run
+    rows = _rows(result)
+    # Stored reward = task reward + bonus * torso x velocity after the step, read from s'
+    # (S^p holds qvel; rootx is qvel[1]).
+    velocity = rows["next_obs"][:, EXTRA + WALKER_QPOS + ROOTX_DOF]
+    shaping = rows["reward"] - rows["task_reward"]
+    np.testing.assert_allclose(shaping, BONUS * velocity, rtol=1e-5, atol=1e-6)
+    assert np.max(np.abs(shaping)) > 1e-3
+    # The same from the physics: the last step of each environment that did not reset after it
+    # reached the final state's data.qvel.
+    envs = jax.device_get(result.state.envs)
+    n = result.config.num_envs
+    checked = 0
+    for e in range(n):
+        if envs.reset[e] == 0:
+            last = rows["t"].size - n + e
+            assert rows["env"][last] == e
+            np.testing.assert_allclose(
+                shaping[last], BONUS * envs.data.qvel[e, ROOTX_DOF], rtol=1e-5, atol=1e-6
+            )
+            checked += 1
+    assert checked >= 1
+    # Training metrics report the unshaped reward (first chunk: the first 3 iterations' rows).
+    first = json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
+    in_chunk = rows["t"] < 3 * result.config.steps_per_iter
+    np.testing.assert_allclose(
+        first["train/reward_per_step"], rows["task_reward"][in_chunk].mean(), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        first["train/forward_bonus_per_step"], shaping[in_chunk].mean(), rtol=1e-4, atol=1e-6
+    )
+
+
+def test_evaluation_uses_the_fixed_seeds(run):
+    result, _ = run
+    trainer = result.trainer
+    e = result.config.eval_episodes
+    params = result.state.agent.actor_params
+    first = trainer.run_evaluation(params, jax.random.PRNGKey(1))
+    second = trainer.run_evaluation(result.state, jax.random.PRNGKey(2))
+    for key in ("return", "score", "length"):
+        assert first[key].shape == (e,)
+        np.testing.assert_array_equal(first[key], second[key])
+        np.testing.assert_array_equal(first[key], result.evaluation[key])
+    assert np.all(first["length"] >= 1) and np.all(first["length"] <= EPISODE)
+    # Episode i starts from reset(fold_in(PRNGKey(EVAL_SEED), i)), HSD-3's convention.
+    base = jax.random.PRNGKey(EVAL_SEED)
+    keys = jnp.stack([jax.random.fold_in(base, i) for i in range(e)])
+    np.testing.assert_array_equal(trainer.eval_keys(), keys)
+    hsd3_like = types.SimpleNamespace(config=types.SimpleNamespace(eval_episodes=e))
+    np.testing.assert_array_equal(HSD3Trainer.eval_keys(hsd3_like), keys)
+    np.testing.assert_array_equal(trainer.eval_keys(50)[:e], keys)
+    expected = trainer.reset_call(keys)  # the reset compiled for the training envs (same shape)
+    for a, b in zip(jax.tree.leaves(trainer.eval_states), jax.tree.leaves(expected), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_evaluation_ignores_shaping(run):
+    result, _ = run
+    trainer = result.trainer
+    shaped = trainer.run_evaluation(result.state.agent.actor_params)
+    # Hurdles: return = cleared hurdles - 1 after a fall (the only early end of an episode).
+    fell = shaped["length"] < EPISODE
+    np.testing.assert_array_equal(shaped["return"], shaped["score"] - fell)
+    plain = make_trainer(dataclasses.replace(result.config, forward_bonus=0.0))
+    key = jax.random.PRNGKey(EVAL_SEED)
+    unshaped = jax.device_get(
+        jax.jit(plain.evaluate_from)(result.state.agent.actor_params, trainer.eval_states, key)
+    )
+    for name in ("return", "score", "length"):
+        np.testing.assert_array_equal(unshaped[name], shaped[name])
+
+
+# -- independent runs under vmap ---------------------------------------------------------------
+
+
+def test_vmapped_runs_are_independent(run):
+    result, _ = run
+    trainer = result.trainer
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    states = jax.jit(jax.vmap(trainer.init))(keys)
+    # Each run's environments are those its own init resets (the single-run convention).
+    own = trainer.reset_call(trainer.env_keys(keys[1]))
+    np.testing.assert_allclose(states.envs.obs.proprio[1], own.obs.proprio, atol=1e-5)
+    states, metrics = jax.jit(jax.vmap(lambda s: trainer.chunk(s, 2)))(states)
+    metrics = jax.device_get(metrics)
+    for k, v in metrics.items():
+        assert v.shape == (2,) and np.all(np.isfinite(v)), k
+    np.testing.assert_array_equal(metrics["learn/iterations"], [1, 1])  # warm-up: iteration 1
+    np.testing.assert_array_equal(np.asarray(states.replay.size), [16, 16])
+    np.testing.assert_array_equal(np.asarray(states.samples), [16, 16])
+    rows = jax.device_get(states.replay.data)
+    assert not np.allclose(rows["obs"][0, :16], rows["obs"][1, :16])
+    assert not np.allclose(rows["action"][0, :16], rows["action"][1, :16])
+    actor = jax.tree.leaves(jax.device_get(states.agent.actor_params))
+    assert any(not np.allclose(a[0], a[1]) for a in actor)
+    assert metrics["learn/critic_loss"][0] != metrics["learn/critic_loss"][1]
