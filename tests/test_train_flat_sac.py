@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from hsdjax.robots import get_robot
+from hsdjax.train import downstream
 from hsdjax.train.flat_sac import (
     EVAL_SEED,
     FAST_COMPILE,
@@ -30,7 +31,6 @@ from hsdjax.train.flat_sac import (
     forward_velocity_index,
     make_trainer,
     preset,
-    train,
 )
 from hsdjax.train.hsd3 import HSD3Trainer
 
@@ -105,13 +105,24 @@ def test_forward_velocity_index():
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def multi(tmp_path_factory):
+    """Two seeds of the smoke preset with shaping, vmapped in one program by the driver."""
     out = tmp_path_factory.mktemp("flat_sac_run")
-    config = preset("smoke", forward_bonus=BONUS, env_overrides=(("episode_length", EPISODE),))
-    assert config.num_envs == config.eval_episodes  # one reset compilation for both
+    config = downstream.make_config(
+        "sac", preset="smoke", seeds=2, forward_bonus=BONUS,
+        env_overrides=(("episode_length", EPISODE),),
+    )  # fmt: skip
+    assert config.run.num_envs == config.run.eval_episodes  # one reset compilation for both
     with contextlib.redirect_stdout(io.StringIO()):
-        result = train(config, out_dir=out, compiler_options=FAST_COMPILE)
+        result = downstream.train(config, out_dir=out, compiler_options=FAST_COMPILE)
     return result, out
+
+
+@pytest.fixture(scope="module")
+def run(multi):
+    """The first seed alone."""
+    result, out = multi
+    return result.run(0), out
 
 
 def _rows(result) -> dict[str, np.ndarray]:
@@ -147,7 +158,7 @@ def test_smoke_run_is_finite(run):
         if np.issubdtype(leaf.dtype, np.floating):
             assert np.all(np.isfinite(leaf))
     final = json.loads((out / "final_evaluation.json").read_text())
-    assert len(final["return"]) == cfg.eval_episodes and final["eval_seed"] == EVAL_SEED
+    assert np.shape(final["return"]) == (2, cfg.eval_episodes) and final["eval_seed"] == EVAL_SEED
 
 
 def test_replay_holds_the_steps_in_order(run):
@@ -182,7 +193,7 @@ def test_replay_holds_the_steps_in_order(run):
 
 
 def test_forward_bonus_by_hand(run):
-    result, out = run
+    result, _ = run
     rows = _rows(result)
     # Stored reward = task reward + bonus * torso x velocity after the step, read from s'
     # (S^p holds qvel; rootx is qvel[1]).
@@ -204,14 +215,22 @@ def test_forward_bonus_by_hand(run):
             )
             checked += 1
     assert checked >= 1
-    # Training metrics report the unshaped reward (first chunk: the first 3 iterations' rows).
+
+
+def test_training_metrics_are_unshaped(multi):
+    # The first chunk's record (the first 3 iterations' rows), averaged over the two seeds as the
+    # driver does.
+    result, out = multi
     first = json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
-    in_chunk = rows["t"] < 3 * result.config.steps_per_iter
+    task, shaping = [], []
+    for r in range(2):
+        rows = _rows(result.run(r))
+        in_chunk = rows["t"] < 3 * result.config.run.steps_per_iter
+        task.append(rows["task_reward"][in_chunk].mean())
+        shaping.append((rows["reward"] - rows["task_reward"])[in_chunk].mean())
+    np.testing.assert_allclose(first["train/reward_per_step"], np.mean(task), atol=1e-6)
     np.testing.assert_allclose(
-        first["train/reward_per_step"], rows["task_reward"][in_chunk].mean(), atol=1e-6
-    )
-    np.testing.assert_allclose(
-        first["train/forward_bonus_per_step"], shaping[in_chunk].mean(), rtol=1e-4, atol=1e-6
+        first["train/forward_bonus_per_step"], np.mean(shaping), rtol=1e-4, atol=1e-6
     )
 
 
@@ -258,24 +277,19 @@ def test_evaluation_ignores_shaping(run):
 # -- independent runs under vmap ---------------------------------------------------------------
 
 
-def test_vmapped_runs_are_independent(run):
-    result, _ = run
-    trainer = result.trainer
-    keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    states = jax.jit(jax.vmap(trainer.init))(keys)
-    # Each run's environments are those its own init resets (the single-run convention).
-    own = trainer.reset_call(trainer.env_keys(keys[1]))
-    np.testing.assert_allclose(states.envs.obs.proprio[1], own.obs.proprio, atol=1e-5)
-    states, metrics = jax.jit(jax.vmap(lambda s: trainer.chunk(s, 2)))(states)
-    metrics = jax.device_get(metrics)
-    for k, v in metrics.items():
-        assert v.shape == (2,) and np.all(np.isfinite(v)), k
-    np.testing.assert_array_equal(metrics["learn/iterations"], [1, 1])  # warm-up: iteration 1
-    np.testing.assert_array_equal(np.asarray(states.replay.size), [16, 16])
-    np.testing.assert_array_equal(np.asarray(states.samples), [16, 16])
+def test_vmapped_runs_are_independent(multi):
+    result, _ = multi
+    states = result.state
+    np.testing.assert_array_equal(np.asarray(states.replay.size), [48, 48])
+    np.testing.assert_array_equal(np.asarray(states.samples), [48, 48])
     rows = jax.device_get(states.replay.data)
     assert not np.allclose(rows["obs"][0, :16], rows["obs"][1, :16])
     assert not np.allclose(rows["action"][0, :16], rows["action"][1, :16])
     actor = jax.tree.leaves(jax.device_get(states.agent.actor_params))
-    assert any(not np.allclose(a[0], a[1]) for a in actor)
-    assert metrics["learn/critic_loss"][0] != metrics["learn/critic_loss"][1]
+    assert all(not np.allclose(a[0], a[1]) for a in actor)
+    # Run r of the program started from its own seed's environments (run.seed + r).
+    trainer = result.multirun.trainer
+    for r, spec in enumerate(result.config.runs()):
+        first = trainer.reset_call(trainer.env_keys(jax.random.PRNGKey(spec["seed"])))
+        # (vmapped and single-run programs differ by float rounding, not by seed: 1e-3.)
+        np.testing.assert_allclose(rows["obs"][r, 0, EXTRA:], first.obs.proprio[0], atol=1e-3)

@@ -23,7 +23,7 @@ import pytest
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax.agents import hierarchy as hier
-from hsdjax.train import make_pretrain
+from hsdjax.train import downstream, make_pretrain
 from hsdjax.train import preset as pretrain_preset
 from hsdjax.train.checkpoint import export_skill, load_skill
 from hsdjax.train.hsd3 import (
@@ -32,7 +32,6 @@ from hsdjax.train.hsd3 import (
     HSD3TrainConfig,
     make_trainer,
     preset,
-    train,
 )
 
 WALKER = gs.walker_goal_space()
@@ -172,13 +171,20 @@ def skill_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def run(skill_dir, tmp_path_factory):
+def multi(skill_dir, tmp_path_factory):
+    """Two HSD-3 seeds of the smoke preset vmapped in one program (the driver of every method)."""
     out = tmp_path_factory.mktemp("hsd3_run")
-    config = preset("smoke")
-    assert config.num_envs == config.eval_episodes  # one reset compilation for both
+    config = downstream.make_config("hsd3", preset="smoke", seeds=2, skill=skill_dir)
     with contextlib.redirect_stdout(io.StringIO()):
-        result = train(config, skill_dir, out_dir=out, compiler_options=FAST_COMPILE)
+        result = downstream.train(config, out_dir=out, compiler_options=FAST_COMPILE)
     return result, out
+
+
+@pytest.fixture(scope="module")
+def run(multi):
+    """The first seed alone."""
+    result, out = multi
+    return result.run(0), out
 
 
 def test_skill_acts_with_tanh_mean(skill_dir):
@@ -211,7 +217,19 @@ def test_smoke_run_is_finite(run):
         if np.issubdtype(leaf.dtype, np.floating):
             assert np.all(np.isfinite(leaf))
     final = json.loads((out / "final_evaluation.json").read_text())
-    assert len(final["return"]) == cfg.eval_episodes and final["eval_seed"] == EVAL_SEED
+    assert np.shape(final["return"]) == (2, cfg.eval_episodes) and final["eval_seed"] == EVAL_SEED
+
+
+def test_vmapped_seeds_are_independent(multi):
+    result, _ = multi
+    agents = result.state.agent
+    # Own parameters, environments and replay per seed (seeds 0 and 1).
+    for leaf in jax.tree.leaves(agents.policy_params):
+        assert not np.allclose(leaf[0], leaf[1])
+    assert not np.allclose(result.state.envs.data.qpos[0], result.state.envs.data.qpos[1])
+    rows = [np.asarray(result.state.replay.data["obs"][r, :8]) for r in range(2)]
+    assert not np.allclose(rows[0], rows[1])
+
 
 
 def _replay_rows(result) -> dict[str, np.ndarray]:
@@ -289,10 +307,9 @@ def test_dense_transitions_match_the_formulas(run):
 def test_evaluation_uses_fixed_seeds(run):
     result, _ = run
     trainer = result.trainer
-    params = result.state.agent.policy_params
-    first = trainer.run_evaluation(params, jax.random.PRNGKey(1))
-    second = trainer.run_evaluation(params, jax.random.PRNGKey(2))
-    for key in ("return", "score", "length"):
+    first = trainer.run_evaluation(result.state, jax.random.PRNGKey(1))
+    second = trainer.run_evaluation(result.state, jax.random.PRNGKey(2))
+    for key in ("return", "score", "length", "subset"):
         assert first[key].shape == (result.config.eval_episodes,)
         np.testing.assert_array_equal(first[key], second[key])
         np.testing.assert_array_equal(first[key], result.evaluation[key])

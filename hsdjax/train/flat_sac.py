@@ -5,8 +5,8 @@ acts in the robot's native action space on the high-level observation concat[tas
 (`agents.hierarchy.high_level_observation`, the same input as HSD-3's high level) and learns
 from the sparse task reward. Same structure as `hsdjax.train.hsd3`: `make_trainer(config)`
 returns a `FlatSACTrainer` of pure, jittable functions (`init`, `chunk`, `evaluate_from`; no
-host round-trips, vmappable over independent runs), plus cached compiled helpers and the `train`
-driver for single runs.
+host round-trips, vmappable over independent runs) and cached compiled helpers for single runs;
+`hsdjax.train.downstream` is the driver (many seeds in one program, logging, checkpoints).
 
 One iteration, all inside `lax.scan`:
   `steps_per_iter` times: N vmapped task environments take one control step each, with actions
@@ -49,18 +49,14 @@ the published sizes per robot (Humanoid: `humanoid_sac.yaml`, 5 environments, ba
 updates per 500 samples, 10^4 warm-up, replay 2 * 10^6) and the budgets of `hsd3`'s `paper`
 preset (5 * 10^6 Walker samples, 5 * 10^7 Humanoid) for like-for-like comparisons.
 
-Not implemented here (as in `hsd3`): checkpointing / resume (`FlatSACTrainState` is a pytree
-that `checkpoint.Checkpointer` could save) and data parallelism over several devices.
+Not implemented here (as in `hsd3`): data parallelism over several devices.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import time
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -73,8 +69,9 @@ from hsdjax import envs as envs_lib
 from hsdjax import replay
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import sac as sac_lib
+from hsdjax.train.compiled import FAST_COMPILE, CompiledCalls
 from hsdjax.train.config_checks import check_dtypes, check_ints
-from hsdjax.train.hsd3 import EVAL_SEED, FAST_COMPILE, eval_summary
+from hsdjax.train.hsd3 import EVAL_SEED
 
 Array = jax.Array
 
@@ -282,7 +279,7 @@ def forward_velocity_index(robot) -> int:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FlatSACTrainer:
+class FlatSACTrainer(CompiledCalls):
     """The pure functions of a flat SAC run (all jittable, vmappable over runs); built by
     `make_trainer`. Compiled versions (once per trainer and argument shapes) are the `*_jit`
     cached properties and the `*_call` / `run_evaluation` helpers."""
@@ -552,22 +549,6 @@ class FlatSACTrainer:
     def evaluate_from_jit(self):
         return jax.jit(self.evaluate_from)
 
-    @functools.cached_property
-    def _compiled(self) -> dict:
-        return {}
-
-    def _call(self, name: str, jitted, args: tuple, static: tuple = ()):
-        """jitted(*args, *static) through an ahead-of-time executable compiled with
-        `compiler_options`, cached by name, static arguments and argument shapes."""
-        leaves, treedef = jax.tree.flatten(args)
-        shapes = tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
-        key = (name, static, treedef, shapes)
-        exe = self._compiled.get(key)
-        if exe is None:
-            options = dict(self.compiler_options) or None
-            exe = jitted.lower(*args, *static).compile(options)
-            self._compiled[key] = exe
-        return exe(*args)
 
     def reset_call(self, keys: Array) -> envs_lib.State:
         return self._call("reset", self.reset_jit, (keys,))
@@ -622,99 +603,10 @@ def make_train(config: FlatSACConfig):
     return trainer.init, trainer.chunk, trainer.evaluate
 
 
-# ------------------------------------------------------------------------------------------------
-# The driver
-
-
-@dataclasses.dataclass
-class FlatSACResult:
-    config: FlatSACConfig
-    state: FlatSACTrainState
-    evaluation: dict[str, np.ndarray] | None  # last evaluation, per episode
-    evaluations: list[dict]  # every evaluation's summary (iteration, samples, means)
-    out_dir: Path | None
-    wall_clock_s: float
-    trainer: FlatSACTrainer
-
-
-def train(
-    config: FlatSACConfig,
-    out_dir: str | Path | None = None,
-    progress: bool = True,
-    compiler_options: dict | None = None,
-) -> FlatSACResult:
-    """Runs flat SAC training (the same driver and outputs as `hsdjax.train.hsd3.train`).
-
-    With `out_dir`: config.json, metrics.jsonl (+ TensorBoard) through `RunLogger`, and
-    final_evaluation.json with the last evaluation's per-episode returns and scores. No
-    checkpoints are written (not implemented yet). `compiler_options`: see `make_trainer`.
-    """
-    from hsdjax.train import logging as run_logging
-
-    trainer = make_trainer(config, compiler_options)
-    out = Path(out_dir) if out_dir is not None else None
-    logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
-    state = trainer.init_state(jax.random.PRNGKey(config.seed))
-
-    t_start = time.perf_counter()
-    last_eval, evaluations, it = None, [], 0
-    while it < config.iterations:
-        length = min(config.chunk_iterations, config.iterations - it)
-        t0 = time.perf_counter()
-        state, stats = trainer.chunk_call(state, length)
-        stats = jax.device_get(stats)
-        dt = time.perf_counter() - t0
-        it = int(state.iteration)
-        record = {k: float(v) for k, v in stats.items()}
-        record.update(
-            iteration=it,
-            samples=int(state.samples),
-            chunk_s=dt,
-            env_steps_per_s=length * config.samples_per_iter / dt,
-            updates_per_s=length * config.updates_per_iter / dt,
-        )
-        bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
-        if bad:
-            record["nonfinite_metrics"] = ",".join(bad)
-        due_eval = (config.eval_every and it % config.eval_every < length) or (
-            it >= config.iterations
-        )
-        if due_eval:
-            key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
-            last_eval = trainer.run_evaluation(state.agent.actor_params, key)
-            summary = eval_summary(last_eval)
-            record.update(summary)
-            evaluations.append({"iteration": it, "samples": int(state.samples), **summary})
-        if logger is not None:
-            logger.log(record, done_iters=it, total_iters=config.iterations)
-        elif progress:
-            print(
-                f"iter {it}/{config.iterations} samples {record['samples']} "
-                f"{record['env_steps_per_s']:.0f} env steps/s "
-                f"reward/step {record['train/reward_per_step']:.4g}",
-                flush=True,
-            )
-    wall = time.perf_counter() - t_start
-    if out is not None:
-        if last_eval is not None:
-            (out / "final_evaluation.json").write_text(json.dumps({
-                "robot": config.robot, "task": config.task, "method": "sac",
-                "eval_seed": EVAL_SEED,
-                "return": np.asarray(last_eval["return"]).tolist(),
-                "score": np.asarray(last_eval["score"]).tolist(),
-                "length": np.asarray(last_eval["length"]).tolist(),
-                **eval_summary(last_eval),
-                "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
-            }, indent=1))  # fmt: skip
-        logger.close()
-    return FlatSACResult(config, state, last_eval, evaluations, out, wall, trainer)
-
-
 __all__ = [
     "EVAL_SEED",
     "FAST_COMPILE",
     "FlatSACConfig",
-    "FlatSACResult",
     "FlatSACTrainState",
     "FlatSACTrainer",
     "PRESET_NAMES",
@@ -722,5 +614,4 @@ __all__ = [
     "make_train",
     "make_trainer",
     "preset",
-    "train",
 ]

@@ -1,8 +1,10 @@
-"""HSD-3 high-level training on a benchmark task (Algorithm 2, appendix D), one seed.
+"""HSD-3 high-level training on a benchmark task (Algorithm 2, appendix D), and SD and
+HSD-Bandit on the same machinery (`HSD3TrainConfig.method`); the functions of one run.
 
 PureJaxRL / Brax style: `make_train(config, skill)` returns pure, jittable
-`(init_fn, chunk_fn, evaluate_fn)`; `train` is the Python driver around compiled chunks that
-logs JSONL metrics and evaluates. No host round-trips happen inside a chunk.
+`(init_fn, chunk_fn, evaluate_fn)`. `hsdjax.train.downstream` vmaps them over seeds (and SD*'s
+goal spaces) and is the driver (logging, evaluation, checkpoints). No host round-trips happen
+inside a chunk.
 
 One iteration, all inside `lax.scan`:
   `steps_per_iter` times: N vmapped task environments take one control step each. An environment
@@ -39,9 +41,9 @@ and method). Per episode: `return`, the sum of rewards (fall penalty -1 included
 `info["episode_score"]` at the episode's end (the published metric: task reward without the fall
 penalty; a fall step scores 0), and `length`. The reported numbers are their means.
 
-Not implemented here: checkpointing / resume of high-level runs (the driver keeps the state in
-memory; `HSD3TrainState` is a pytree that `checkpoint.Checkpointer` could save), data
-parallelism over several devices, and the published code's absolute-x input of the high level.
+Not implemented here: data parallelism over several devices, and the published code's
+absolute-x input of the high level. SD and HSD-Bandit use HSD-3's presets (appendix E: identical
+hyper-parameters); the published HSD-Bandit's 31,000 warm-up samples are not its preset here.
 The `paper` preset is Table 5 per robot (its learning rates are 10x those of the published
 config, which are the dataclass defaults).
 """
@@ -50,10 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
-import math
-import time
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -65,7 +63,8 @@ from hsdjax import envs as envs_lib
 from hsdjax import replay
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
-from hsdjax.train.checkpoint import Skill, load_skill
+from hsdjax.train.checkpoint import Skill
+from hsdjax.train.compiled import FAST_COMPILE, CompiledCalls
 from hsdjax.train.config_checks import check_dtypes, check_ints
 
 Array = jax.Array
@@ -73,12 +72,15 @@ Array = jax.Array
 # Evaluation episode e always starts from jax.random.fold_in(PRNGKey(EVAL_SEED), e).
 EVAL_SEED = 20211206
 
-# XLA options that halve CPU compile times of the MJX programs (slower code): for smoke runs
-# and tests on a CPU, e.g. `train(..., compiler_options=FAST_COMPILE)`.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 DEFAULT_ACTION_INTERVAL = 5
 TASK_ACTION_INTERVAL = {"pole_balance": 1}
+
+# The high-level methods this trainer runs (SD* is a sweep of SD runs: `hsdjax.train.downstream`).
+METHODS = ("hsd3", "sd", "hsd_bandit")
+
+# HSD-Bandit's sliding window of finished episodes (reference 5.2: window 500).
+BANDIT_WINDOW = 500
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +94,10 @@ class HSD3TrainConfig:
     robot: str = "walker"
     task: str = "hurdles"
     preset: str = "custom"
+    # "hsd3"; "sd" (one goal space: pi_g and a critic, no pi_f); "hsd_bandit" (F uniform in
+    # training, the best arm of a sliding-window bandit over episode returns at evaluation, plain
+    # critic). Which goal spaces each run may use is given per run (`init(key, allowed)`).
+    method: str = "hsd3"
     num_envs: int = 1
     steps_per_iter: int = 50
     updates_per_iter: int = 50
@@ -146,11 +152,15 @@ class HSD3TrainConfig:
             target_entropy_factor_d=self.target_entropy_factor_d,
             target_entropy_factor_c=self.target_entropy_factor_c,
             matmul_dtype=None if self.matmul_dtype == "float32" else jnp.bfloat16,
+            task_choice="learned" if self.method == "hsd3" else "uniform",
+            critic_input="plain" if self.method == "hsd_bandit" else "channels",
         )  # fmt: skip
 
     def validate(self) -> None:
         if self.robot not in envs_lib.ROBOTS:
             raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; valid methods: {list(METHODS)}")
         if self.task not in envs_lib.BENCHMARK_TASKS:
             raise ValueError(
                 f"unknown task {self.task!r}; valid tasks: {list(envs_lib.BENCHMARK_TASKS)}"
@@ -185,7 +195,7 @@ class HSD3TrainConfig:
 
 def _preset(name: str, robot: str, task: str) -> HSD3TrainConfig:
     walker = robot == "walker"
-    base = dict(robot=robot, task=task, preset=name)
+    base = dict(robot=robot, task=task, preset=name)  # SD and HSD-Bandit: the same (appendix E)
     if not walker:
         base["task_lr"] = 1e-4  # the published Humanoid config
     if name == "paper":
@@ -232,7 +242,8 @@ PRESET_NAMES = ("paper", "parallel", "smoke")
 
 
 def preset(name: str, robot: str = "walker", task: str = "hurdles", **overrides) -> HSD3TrainConfig:
-    """A named preset for `robot` on `task`, with field overrides; validated."""
+    """A named preset for `robot` on `task`, with field overrides (`method=` included);
+    validated."""
     config = _preset(name, robot, task)
     valid = [f.name for f in dataclasses.fields(config)]
     unknown = sorted(set(overrides) - set(valid))
@@ -257,14 +268,61 @@ class OptionBuffer:
 
 
 @struct.dataclass
+class BanditWindow:
+    """The last `BANDIT_WINDOW` finished training episodes: the goal space active at the
+    episode's end (the arm credited, as released) and the episode's return."""
+
+    arm: Array  # (W,) int32
+    value: Array  # (W,) float32
+    filled: Array  # (W,) bool
+    pos: Array  # () int32 next slot
+
+    @staticmethod
+    def empty(size: int = BANDIT_WINDOW) -> BanditWindow:
+        return BanditWindow(
+            arm=jnp.zeros((size,), jnp.int32), value=jnp.zeros((size,), jnp.float32),
+            filled=jnp.zeros((size,), bool), pos=jnp.zeros((), jnp.int32),
+        )  # fmt: skip
+
+    def add(self, ended: Array, arm: Array, value: Array) -> BanditWindow:
+        """Appends the entries where `ended` (N,) holds, in environment order."""
+        size = self.arm.shape[0]
+        order = jnp.cumsum(ended.astype(jnp.int32)) - 1
+        slot = jnp.where(ended, (self.pos + order) % size, size)  # size: out of range, dropped
+        return BanditWindow(
+            arm=self.arm.at[slot].set(arm.astype(jnp.int32), mode="drop"),
+            value=self.value.at[slot].set(value.astype(jnp.float32), mode="drop"),
+            filled=self.filled.at[slot].set(True, mode="drop"),
+            pos=(self.pos + jnp.sum(ended.astype(jnp.int32))) % size,
+        )
+
+    def means(self, num_arms: int) -> tuple[Array, Array]:
+        """Per arm: (mean value in the window, count)."""
+        onehot = jax.nn.one_hot(self.arm, num_arms) * self.filled[:, None]
+        count = jnp.sum(onehot, axis=0)
+        return jnp.sum(onehot * self.value[:, None], axis=0) / jnp.maximum(count, 1.0), count
+
+    def best_arm(self, allowed: Array) -> Array:
+        """The allowed arm with the highest windowed mean (`best_action()`); arms never seen
+        rank last; with an empty window, the first allowed arm."""
+        mean, count = self.means(allowed.shape[0])
+        score = jnp.where((count > 0) & (allowed > 0), mean, -jnp.inf)
+        first_allowed = jnp.argmax(allowed > 0)
+        return jnp.where(jnp.any(jnp.isfinite(score)), jnp.argmax(score), first_allowed)
+
+
+@struct.dataclass
 class HSD3TrainState:
-    agent: hsd3_lib.HSD3State
-    skill_params: Any  # the frozen skill's parameters (an argument, not a compiled constant)
+    agent: hsd3_lib.HSD3State  # agent.allowed: the goal spaces of this run
+    # The frozen skill's parameters: an argument, not a compiled constant, and shared (not
+    # batched) when runs are vmapped (see `run_axes`).
+    skill_params: Any
     replay: replay.ReplayState
     envs: envs_lib.State  # batched over num_envs
     option: hier.Option  # batched over num_envs
     buffer: OptionBuffer
     episode_return: Array  # (N,) running sum of rewards of the current episodes
+    bandit: BanditWindow  # finished episodes' returns per goal space (HSD-Bandit's choice)
     key: Array
     iteration: Array  # int32
     samples: Array  # int32 environment steps taken so far (all environments)
@@ -291,7 +349,7 @@ def _reward_to_go_weights(gamma: float, c: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class HSD3Trainer:
+class HSD3Trainer(CompiledCalls):
     """The pure functions of a high-level training run (all jittable); built by `make_trainer`.
 
     Jitted versions (compiled once per trainer, shared by the driver and tests) are the
@@ -354,14 +412,25 @@ class HSD3Trainer:
             "env": f((), jnp.int32),
         }
 
-    def init_from_envs(self, key: Array, env_states: envs_lib.State) -> HSD3TrainState:
-        """The initial state around already reset environments (jittable, no physics)."""
+    def default_allowed(self) -> Array:
+        """All goal spaces for HSD-3 and HSD-Bandit; the full one (the last) for SD."""
+        n = self.agent.num_subsets
+        if self.config.method == "sd":
+            return jax.nn.one_hot(n - 1, n, dtype=jnp.float32)
+        return jnp.ones((n,), jnp.float32)
+
+    def init_from_envs(
+        self, key: Array, env_states: envs_lib.State, allowed: Array | None = None
+    ) -> HSD3TrainState:
+        """The initial state around already reset environments (jittable, no physics).
+        `allowed` (N,): the run's goal spaces (default `default_allowed`)."""
         cfg = self.config
         n, c = cfg.num_envs, self.interval
         storage = jnp.float32 if cfg.storage_dtype == "float32" else jnp.bfloat16
         k_agent, key = jax.random.split(key)
+        allowed = self.default_allowed() if allowed is None else allowed
         return HSD3TrainState(
-            agent=self.agent.init(k_agent),
+            agent=self.agent.init(k_agent, allowed),
             skill_params=jax.tree.map(jnp.asarray, self.skill.params),
             replay=replay.init(self.transition_example(), cfg.buffer_size, storage),
             envs=env_states,
@@ -372,17 +441,23 @@ class HSD3Trainer:
                 t=jnp.zeros((n, c), jnp.int32),
             ),
             episode_return=jnp.zeros((n,), jnp.float32),
+            bandit=BanditWindow.empty(),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
             samples=jnp.zeros((), jnp.int32),
         )
 
+    def run_axes(self, state: HSD3TrainState) -> HSD3TrainState:
+        """vmap axes of a state over independent runs: all batched but the skill's parameters."""
+        axes = jax.tree.map(lambda _: 0, state)
+        return axes.replace(skill_params=None)
+
     def env_keys(self, key: Array) -> Array:
         return jax.random.split(jax.random.fold_in(key, 1), self.config.num_envs)
 
-    def init(self, key: Array) -> HSD3TrainState:
+    def init(self, key: Array, allowed: Array | None = None) -> HSD3TrainState:
         """Pure init: reset the training environments, fresh agent, empty replay."""
-        return self.init_from_envs(key, self.reset_envs(self.env_keys(key)))
+        return self.init_from_envs(key, self.reset_envs(self.env_keys(key)), allowed)
 
     # -- acting --------------------------------------------------------------------------------
 
@@ -401,12 +476,13 @@ class HSD3Trainer:
         """One control step of all training environments; stores finished options' transitions."""
         cfg, c = self.config, self.interval
         gamma = cfg.discount
-        states, option, buf, rb, ep_ret, key, (policy_params, skill_params), warm = carry
+        states, option, buf, rb, ep_ret, bandit, key, (policy_params, skill_params), warm = carry
+        allowed = policy_params["allowed"]
         n = cfg.num_envs
         key, k_act, k_rand, k_ref = jax.random.split(key, 4)
         hl = hier.high_level_observation(states.obs)
-        r_subset, r_goal = self.agent.random_action(k_rand, (n,))
-        p_subset, p_goal = self.agent.act(policy_params, hl, k_act)
+        r_subset, r_goal = self.agent.random_action(k_rand, (n,), allowed)
+        p_subset, p_goal = self.agent.act(policy_params["net"], hl, k_act, allowed=allowed)
         subset = jnp.where(warm, r_subset, p_subset)
         goal = jnp.where(warm, r_goal, p_goal)
         nxt, option, new, end = self._control_step(skill_params, states, option, subset, goal)
@@ -452,6 +528,7 @@ class HSD3Trainer:
 
         done = nxt.done > 0
         ep_ret = ep_ret + reward
+        bandit = bandit.add(done, option.subset, ep_ret)
         stats = {
             "reward": jnp.sum(reward),
             "episodes": jnp.sum(done),
@@ -473,7 +550,7 @@ class HSD3Trainer:
                 nxt,
             )
         params = (policy_params, skill_params)
-        return (nxt, option, buf, rb, ep_ret, key, params, warm), stats
+        return (nxt, option, buf, rb, ep_ret, bandit, key, params, warm), stats
 
     # -- one iteration -------------------------------------------------------------------------
 
@@ -481,16 +558,17 @@ class HSD3Trainer:
         cfg = self.config
         warm = ts.samples < cfg.warmup_samples
         key, k_collect = jax.random.split(ts.key)
+        policy = {"net": ts.agent.policy_params, "allowed": ts.agent.allowed}
         carry = (
-            ts.envs, ts.option, ts.buffer, ts.replay, ts.episode_return, k_collect,
-            (ts.agent.policy_params, ts.skill_params), warm,
+            ts.envs, ts.option, ts.buffer, ts.replay, ts.episode_return, ts.bandit, k_collect,
+            (policy, ts.skill_params), warm,
         )  # fmt: skip
         t0 = ts.iteration * cfg.steps_per_iter
         carry, stats = jax.lax.scan(self._env_step, carry, t0 + jnp.arange(cfg.steps_per_iter))
-        envs, option, buf, rb, ep_ret, _, _, _ = carry
+        envs, option, buf, rb, ep_ret, bandit, _, _, _ = carry
         ts = ts.replace(
-            envs=envs, option=option, buffer=buf, replay=rb, episode_return=ep_ret, key=key,
-            samples=ts.samples + cfg.samples_per_iter,
+            envs=envs, option=option, buffer=buf, replay=rb, episode_return=ep_ret,
+            bandit=bandit, key=key, samples=ts.samples + cfg.samples_per_iter,
         )  # fmt: skip
         return ts, jax.tree.map(jnp.sum, stats)
 
@@ -561,13 +639,20 @@ class HSD3Trainer:
     def eval_initial_states(self) -> envs_lib.State:
         return self.reset_envs(self.eval_keys())
 
-    def evaluate_from(
-        self, policy_params, states: envs_lib.State, key: Array, skill_params=None
-    ) -> dict:
-        """Deterministic episodes from `states` (one per environment): per-episode `return`,
-        `score` (info["episode_score"] at the episode's end) and `length`. `skill_params`
-        defaults to the skill's own."""
-        skill_params = self.skill.params if skill_params is None else skill_params
+    def eval_allowed(self, ts: HSD3TrainState) -> Array:
+        """The goal spaces the deterministic policy may pick: the run's, or for HSD-Bandit the
+        bandit's best arm alone."""
+        if self.config.method == "hsd_bandit":
+            best = ts.bandit.best_arm(ts.agent.allowed)
+            return jax.nn.one_hot(best, self.agent.num_subsets, dtype=jnp.float32)
+        return ts.agent.allowed
+
+    def evaluate_from(self, ts: HSD3TrainState, states: envs_lib.State, key: Array) -> dict:
+        """Deterministic episodes of the run `ts` from `states` (one per environment):
+        per-episode `return`, `score` (info["episode_score"] at the episode's end), `length`
+        and the goal space `subset` chosen first."""
+        policy_params, skill_params = ts.agent.policy_params, ts.skill_params
+        allowed = self.eval_allowed(ts)
         e = states.reset.shape[0]
         option = self.empty_option(states)
         zeros = jnp.zeros((e,), jnp.float32)
@@ -580,7 +665,7 @@ class HSD3Trainer:
             t, states, option, active, ret, score, length, key = carry
             key, k = jax.random.split(key)
             hl = hier.high_level_observation(states.obs)
-            subset, goal = self.agent.act(policy_params, hl, k, deterministic=True)
+            subset, goal = self.agent.act(policy_params, hl, k, True, allowed)
             nxt, option, _, end = self._control_step(skill_params, states, option, subset, goal)
             option = option.replace(step=jnp.where(end, 0, option.step + 1))
             ret = ret + jnp.where(active, _nan_to_zero(nxt.reward), 0.0)
@@ -594,11 +679,14 @@ class HSD3Trainer:
             jnp.zeros((e,), jnp.int32), key,
         )  # fmt: skip
         _, _, _, _, ret, score, length, _ = jax.lax.while_loop(cond, body, init)
-        return {"return": ret, "score": score, "length": length}
+        first, _ = self.agent.act(
+            policy_params, hier.high_level_observation(states.obs), key, True, allowed
+        )
+        return {"return": ret, "score": score, "length": length, "subset": first}
 
-    def evaluate(self, policy_params, key: Array) -> dict:
+    def evaluate(self, ts: HSD3TrainState, key: Array) -> dict:
         """Pure evaluation on the fixed seeds (resets included)."""
-        return self.evaluate_from(policy_params, self.eval_initial_states(), key)
+        return self.evaluate_from(ts, self.eval_initial_states(), key)
 
     # -- compiled, cached (one compilation per trainer and argument shapes) ------------------
 
@@ -618,22 +706,6 @@ class HSD3Trainer:
     def evaluate_from_jit(self):
         return jax.jit(self.evaluate_from)
 
-    @functools.cached_property
-    def _compiled(self) -> dict:
-        return {}
-
-    def _call(self, name: str, jitted, args: tuple, static: tuple = ()):
-        """jitted(*args, *static) through an ahead-of-time executable compiled with
-        `compiler_options`, cached by name, static arguments and argument shapes."""
-        leaves, treedef = jax.tree.flatten(args)
-        shapes = tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves)
-        key = (name, static, treedef, shapes)
-        exe = self._compiled.get(key)
-        if exe is None:
-            options = dict(self.compiler_options) or None
-            exe = jitted.lower(*args, *static).compile(options)
-            self._compiled[key] = exe
-        return exe(*args)
 
     def reset_call(self, keys: Array) -> envs_lib.State:
         return self._call("reset", self.reset_jit, (keys,))
@@ -656,10 +728,10 @@ class HSD3Trainer:
         length = self.config.chunk_iterations if length is None else length
         return self._call("chunk", self.chunk_jit, (state,), (length,))
 
-    def run_evaluation(self, policy_params, key: Array | None = None) -> dict[str, np.ndarray]:
+    def run_evaluation(self, ts: HSD3TrainState, key: Array | None = None) -> dict[str, np.ndarray]:
         """Evaluation on the fixed seeds (compiled once per trainer), as host numpy arrays."""
         key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
-        args = (policy_params, self.eval_states, key, self.skill.params)
+        args = (ts, self.eval_states, key)
         return jax.device_get(self._call("eval", self.evaluate_from_jit, args))
 
 
@@ -701,127 +773,22 @@ def make_train(config: HSD3TrainConfig, skill: Skill):
 
     init_fn(key) -> HSD3TrainState
     chunk_fn(state) -> (state, metrics): `chunk_iterations` iterations in one lax.scan
-    evaluate_fn(policy_params, key) -> {"return", "score", "length"}: (eval_episodes,) each,
-        deterministic policies on the fixed evaluation seeds (`policy_params` is
-        `state.agent.policy_params`)
+    evaluate_fn(state, key) -> {"return", "score", "length", "subset"}: (eval_episodes,) each,
+        deterministic policies on the fixed evaluation seeds
     """
     trainer = make_trainer(config, skill)
     return trainer.init, trainer.chunk, trainer.evaluate
 
 
-# ------------------------------------------------------------------------------------------------
-# The driver
-
-
-@dataclasses.dataclass
-class HSD3Result:
-    config: HSD3TrainConfig
-    state: HSD3TrainState
-    evaluation: dict[str, np.ndarray] | None  # last evaluation, per episode
-    evaluations: list[dict]  # every evaluation's summary (iteration, samples, means)
-    out_dir: Path | None
-    wall_clock_s: float
-    trainer: HSD3Trainer
-
-
-def eval_summary(evaluation: dict) -> dict[str, float]:
-    ret = np.asarray(evaluation["return"], np.float64)
-    score = np.asarray(evaluation["score"], np.float64)
-    return {
-        "eval/return_mean": float(ret.mean()),
-        "eval/return_std": float(ret.std()),
-        "eval/score_mean": float(score.mean()),
-        "eval/score_std": float(score.std()),
-        "eval/length_mean": float(np.mean(evaluation["length"])),
-    }
-
-
-def train(
-    config: HSD3TrainConfig,
-    skill_dir: str | Path | Skill,
-    out_dir: str | Path | None = None,
-    progress: bool = True,
-    compiler_options: dict | None = None,
-) -> HSD3Result:
-    """Runs high-level training with the skill in `skill_dir` (or a loaded `Skill`).
-
-    With `out_dir`: config.json, metrics.jsonl (+ TensorBoard) through `RunLogger`, and
-    final_evaluation.json with the last evaluation's per-episode returns and scores. No
-    checkpoints are written (not implemented yet). `compiler_options`: see `make_trainer`.
-    """
-    from hsdjax.train import logging as run_logging
-
-    skill = skill_dir if isinstance(skill_dir, Skill) else load_skill(skill_dir)
-    trainer = make_trainer(config, skill, compiler_options)
-    out = Path(out_dir) if out_dir is not None else None
-    logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
-    state = trainer.init_state(jax.random.PRNGKey(config.seed))
-
-    t_start = time.perf_counter()
-    last_eval, evaluations, it = None, [], 0
-    while it < config.iterations:
-        length = min(config.chunk_iterations, config.iterations - it)
-        t0 = time.perf_counter()
-        state, stats = trainer.chunk_call(state, length)
-        stats = jax.device_get(stats)
-        dt = time.perf_counter() - t0
-        it = int(state.iteration)
-        record = {k: float(v) for k, v in stats.items()}
-        record.update(
-            iteration=it,
-            samples=int(state.samples),
-            chunk_s=dt,
-            env_steps_per_s=length * config.samples_per_iter / dt,
-            updates_per_s=length * config.updates_per_iter / dt,
-        )
-        bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
-        if bad:
-            record["nonfinite_metrics"] = ",".join(bad)
-        due_eval = (config.eval_every and it % config.eval_every < length) or (
-            it >= config.iterations
-        )
-        if due_eval:
-            key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
-            last_eval = trainer.run_evaluation(state.agent.policy_params, key)
-            summary = eval_summary(last_eval)
-            record.update(summary)
-            evaluations.append({"iteration": it, "samples": int(state.samples), **summary})
-        if logger is not None:
-            logger.log(record, done_iters=it, total_iters=config.iterations)
-        elif progress:
-            print(
-                f"iter {it}/{config.iterations} samples {record['samples']} "
-                f"{record['env_steps_per_s']:.0f} env steps/s "
-                f"reward/step {record['train/reward_per_step']:.4g}",
-                flush=True,
-            )
-    wall = time.perf_counter() - t_start
-    if out is not None:
-        if last_eval is not None:
-            (out / "final_evaluation.json").write_text(json.dumps({
-                "robot": config.robot, "task": config.task, "eval_seed": EVAL_SEED,
-                "return": np.asarray(last_eval["return"]).tolist(),
-                "score": np.asarray(last_eval["score"]).tolist(),
-                "length": np.asarray(last_eval["length"]).tolist(),
-                **eval_summary(last_eval),
-                "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
-            }, indent=1))  # fmt: skip
-        logger.close()
-    return HSD3Result(config, state, last_eval, evaluations, out, wall, trainer)
-
-
 __all__ = [
     "EVAL_SEED",
     "FAST_COMPILE",
-    "HSD3Result",
     "HSD3TrainConfig",
     "HSD3TrainState",
     "HSD3Trainer",
     "PRESET_NAMES",
     "OptionBuffer",
-    "eval_summary",
     "make_train",
     "make_trainer",
     "preset",
-    "train",
 ]

@@ -1,0 +1,427 @@
+"""Training on the benchmark tasks, every method, many seeds in one compiled program.
+
+    from hsdjax.train import downstream
+    config = downstream.make_config("hsd3", robot="walker", task="hurdles", preset="paper",
+                                    seeds=9, skill="runs/walker/skill")
+    result = downstream.train(config, out_dir="runs/walker-hurdles-hsd3")
+
+Methods (`METHODS`): "hsd3", "sd" (one goal space, the full one by default), "sd_star" (SD on
+every goal space of `goal_spaces`, default all 31; `hsdjax report` picks the best per task and
+lists the sweep), "hsd_bandit" (all run by `hsdjax.train.hsd3`'s trainer with the pre-trained
+skill) and "sac" (`hsdjax.train.flat_sac`, no skill).
+
+R independent runs (`seeds`, times the swept goal spaces for "sd_star"), each with its own
+parameters, replay, environments and keys, are one state with a leading axis R: `jax.vmap` of the
+method's pure `init_from_envs`, `chunk` and `evaluate_from`, so a chunk of iterations of all runs
+is one compiled call (the skill's parameters are shared, not copied per run). Run r of goal space
+F uses seed `run.seed + r` (the same seeds for every F of a sweep).
+
+Outputs in `out_dir`:
+    config.json         the configuration and the R runs ({"seed", "goal_space"}), for `report`
+    metrics.jsonl       one record per chunk: training metrics averaged over the runs
+    evaluations.jsonl   per evaluation, per run: mean and per-episode return and score
+                        (appendix E: 50 deterministic episodes on the same fixed seeds every time)
+    checkpoints/        orbax checkpoints of the whole state (`--resume` continues from the last)
+    final_evaluation.json
+Non-finite parameters are never checkpointed: the run stops with an error instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hsdjax import goal_spaces as gs
+from hsdjax.train import flat_sac
+from hsdjax.train import hsd3 as hsd3_train
+from hsdjax.train.checkpoint import Checkpointer, Skill, load_skill
+from hsdjax.train.compiled import CompiledCalls
+from hsdjax.train.config_checks import check_ints
+
+METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
+SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
+EVAL_SEED = hsd3_train.EVAL_SEED
+
+RunConfig = hsd3_train.HSD3TrainConfig | flat_sac.FlatSACConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class DownstreamConfig:
+    """A method, its per-run configuration (`run`), and how many runs of it to vmap."""
+
+    method: str
+    run: RunConfig
+    seeds: int = 1
+    # Goal-space names (`gs.subset_names`): SD's one space, SD*'s sweep, or the spaces HSD-3 /
+    # HSD-Bandit may choose from. (): the method's default.
+    goal_spaces: tuple[str, ...] = ()
+    skill: str | None = None  # the exported skill's directory (skill methods only)
+    checkpoint_every: int = 0  # iterations between checkpoints (0: only at the end)
+
+    @property
+    def robot(self) -> str:
+        return self.run.robot
+
+    @property
+    def task(self) -> str:
+        return self.run.task
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; valid methods: {list(METHODS)}")
+        check_ints(self, ("seeds",), 1)
+        check_ints(self, ("checkpoint_every",), 0)
+        want = flat_sac.FlatSACConfig if self.method == "sac" else hsd3_train.HSD3TrainConfig
+        if not isinstance(self.run, want):
+            raise ValueError(f"method {self.method!r} needs a {want.__name__}")
+        self.run.validate()
+        if self.method == "sac":
+            if self.goal_spaces:
+                raise ValueError("method 'sac' has no goal spaces; drop goal_spaces")
+            return
+        if self.skill is None:
+            raise ValueError(f"method {self.method!r} needs a pre-trained skill (skill=DIR)")
+        self.runs()  # checks the goal-space names
+
+    def space_names(self) -> tuple[str, ...]:
+        space = {"walker": gs.walker_goal_space, "humanoid": gs.humanoid_goal_space}[self.robot]
+        return gs.subset_names(space())
+
+    def runs(self) -> list[dict]:
+        """[{"seed", "goal_space"}] per run; goal_space None where the method's default."""
+        seeds = [self.run.seed + i for i in range(self.seeds)]
+        if self.method == "sac":
+            return [{"seed": s, "goal_space": None} for s in seeds]
+        names = self.space_names()
+        unknown = [g for g in self.goal_spaces if g not in names]
+        if unknown:
+            raise ValueError(
+                f"unknown goal space(s) {unknown} for the {self.robot}; valid: {list(names)}"
+            )
+        if len(set(self.goal_spaces)) != len(self.goal_spaces):
+            raise ValueError(f"goal_spaces {list(self.goal_spaces)} has duplicates")
+        if self.method == "sd":
+            if len(self.goal_spaces) > 1:
+                raise ValueError(f"SD trains one goal space, got {list(self.goal_spaces)}")
+            space = self.goal_spaces[0] if self.goal_spaces else names[-1]
+            return [{"seed": s, "goal_space": space} for s in seeds]
+        if self.method == "sd_star":
+            sweep = self.goal_spaces or names
+            return [{"seed": s, "goal_space": g} for g in sweep for s in seeds]
+        label = "|".join(self.goal_spaces) if self.goal_spaces else None
+        return [{"seed": s, "goal_space": label} for s in seeds]
+
+    def allowed(self) -> np.ndarray:
+        """(R, N) goal-space masks of the runs (skill methods)."""
+        names = self.space_names()
+        rows = []
+        for spec in self.runs():
+            chosen = names if spec["goal_space"] is None else spec["goal_space"].split("|")
+            rows.append([float(n in chosen) for n in names])
+        return np.asarray(rows, np.float32)
+
+    def to_json(self) -> dict:
+        return {
+            "robot": self.robot, "task": self.task, "method": self.method,
+            "seeds": self.seeds, "goal_spaces": list(self.goal_spaces), "skill": self.skill,
+            "checkpoint_every": self.checkpoint_every, "runs": self.runs(),
+            "run": self.run.to_json(),
+        }  # fmt: skip
+
+
+def make_config(
+    method: str,
+    robot: str = "walker",
+    task: str = "hurdles",
+    preset: str = "paper",
+    seeds: int = 1,
+    goal_spaces: tuple[str, ...] | list[str] = (),
+    skill: str | Path | None = None,
+    checkpoint_every: int = 0,
+    **overrides: Any,
+) -> DownstreamConfig:
+    """The method's named preset with per-run field overrides; validated."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {list(METHODS)}")
+    if method == "sac":
+        run = flat_sac.preset(preset, robot, task, **overrides)
+    else:
+        inner = "sd" if method == "sd_star" else method
+        run = hsd3_train.preset(preset, robot, task, method=inner, **overrides)
+    config = DownstreamConfig(
+        method=method, run=run, seeds=seeds, goal_spaces=tuple(goal_spaces),
+        skill=None if skill is None else str(skill), checkpoint_every=checkpoint_every,
+    )  # fmt: skip
+    config.validate()
+    return config
+
+
+# ------------------------------------------------------------------------------------------------
+# R runs as one program
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MultiRun(CompiledCalls):
+    """vmapped init / chunk / evaluation of a method's trainer over R runs (see module doc)."""
+
+    config: DownstreamConfig
+    trainer: Any  # hsd3_train.HSD3Trainer or flat_sac.FlatSACTrainer
+    compiler_options: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def num_runs(self) -> int:
+        return len(self.config.runs())
+
+    def _init_one(self, key, env_states, allowed):
+        if self.config.method == "sac":
+            return self.trainer.init_from_envs(key, env_states)
+        return self.trainer.init_from_envs(key, env_states, allowed)
+
+    def _allowed(self) -> jax.Array:
+        if self.config.method == "sac":
+            return jnp.zeros((self.num_runs, 1), jnp.float32)  # unused
+        return jnp.asarray(self.config.allowed())
+
+    def keys(self) -> jax.Array:
+        return jnp.stack([jax.random.PRNGKey(r["seed"]) for r in self.config.runs()])
+
+    def axes(self) -> Any:
+        """vmap axes of the batched state (the trainer's `run_axes` if it has one, else 0)."""
+        one = jax.eval_shape(
+            self._init_one, jax.random.PRNGKey(0),
+            jax.eval_shape(self.trainer.reset_envs, self.trainer.env_keys(jax.random.PRNGKey(0))),
+            self._allowed()[0],
+        )  # fmt: skip
+        if hasattr(self.trainer, "run_axes"):
+            return self.trainer.run_axes(one)
+        return jax.tree.map(lambda _: 0, one)
+
+    def init(self, keys: jax.Array, allowed: jax.Array) -> Any:
+        def one(key, allowed):
+            states = self.trainer.reset_envs(self.trainer.env_keys(key))
+            return self._init_one(key, states, allowed)
+
+        return jax.vmap(one, out_axes=self.axes())(keys, allowed)
+
+    def chunk(self, state: Any, length: int) -> tuple[Any, dict]:
+        axes = self.axes()
+        run = jax.vmap(lambda s: self.trainer.chunk(s, length), in_axes=(axes,),
+                       out_axes=(axes, 0))  # fmt: skip
+        return run(state)
+
+    def evaluate(self, state: Any, eval_states: Any, key: jax.Array) -> dict:
+        run = jax.vmap(self.trainer.evaluate_from, in_axes=(self.axes(), None, None))
+        return run(state, eval_states, key)
+
+    def eval_states(self) -> Any:
+        return self.trainer.reset_envs(self.trainer.eval_keys())
+
+    def run_state(self, state: Any, r: int) -> Any:
+        """Run r's state alone (unbatched), e.g. for the single-run trainer's functions."""
+        return jax.tree.map(
+            lambda axis, x: x if axis is None else x[r], self.axes(), state,
+            is_leaf=lambda x: x is None,
+        )  # fmt: skip
+
+    # -- compiled once per MultiRun (AOT, with the compiler options) ----------------------------
+
+    def init_call(self) -> Any:
+        """The R runs' initial state; every leaf its own buffer (the chunk donates it)."""
+        state = self._call("init", jax.jit(self.init), (self.keys(), self._allowed()))
+        return jax.tree.map(jnp.copy, state)
+
+    @functools.cached_property
+    def _chunk_jit(self):
+        return jax.jit(self.chunk, static_argnums=1, donate_argnums=0)
+
+    def chunk_call(self, state: Any, length: int) -> tuple[Any, dict]:
+        return self._call("chunk", self._chunk_jit, (state,), (length,))
+
+    @functools.cached_property
+    def _eval_states(self) -> Any:
+        return self._call("reset_eval", jax.jit(self.eval_states), ())
+
+    def eval_call(self, state: Any, key: jax.Array) -> dict[str, np.ndarray]:
+        """Evaluation of every run on the fixed episodes, as host arrays (R, episodes)."""
+        args = (state, self._eval_states, key)
+        return jax.device_get(self._call("eval", jax.jit(self.evaluate), args))
+
+
+def make_multirun(
+    config: DownstreamConfig, skill: Skill | None = None, compiler_options: dict | None = None
+) -> MultiRun:
+    """The method's trainer (the skill loaded from `config.skill` unless given) and its R-run
+    vmapped functions. `compiler_options`: XLA options (e.g. `hsd3.FAST_COMPILE`)."""
+    config.validate()
+    if config.method == "sac":
+        trainer = flat_sac.make_trainer(config.run, compiler_options)
+    else:
+        skill = load_skill(config.skill) if skill is None else skill
+        trainer = hsd3_train.make_trainer(config.run, skill, compiler_options)
+    return MultiRun(config, trainer, tuple(sorted((compiler_options or {}).items())))
+
+
+# ------------------------------------------------------------------------------------------------
+# The driver
+
+
+@dataclasses.dataclass
+class RunView:
+    """One run of a result, unbatched: its per-run config, state, trainer and last evaluation."""
+
+    config: RunConfig
+    state: Any
+    trainer: Any
+    evaluation: dict[str, np.ndarray] | None
+
+
+@dataclasses.dataclass
+class DownstreamResult:
+    config: DownstreamConfig
+    state: Any  # batched over the R runs
+    evaluation: dict[str, np.ndarray] | None  # last evaluation, (R, episodes) per key
+    evaluations: list[dict]  # every evaluations.jsonl line
+    out_dir: Path | None
+    wall_clock_s: float
+    multirun: MultiRun
+
+    def run(self, r: int) -> RunView:
+        """Run r alone (`config.runs()[r]`)."""
+        ev = None if self.evaluation is None else {k: v[r] for k, v in self.evaluation.items()}
+        mr = self.multirun
+        return RunView(self.config.run, mr.run_state(self.state, r), mr.trainer, ev)
+
+
+def _finite(tree: Any) -> bool:
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+
+
+def evaluation_line(evaluation: dict, iteration: int, samples: int) -> dict:
+    ret = np.asarray(evaluation["return"], np.float64)
+    score = np.asarray(evaluation["score"], np.float64)
+    line = {
+        "iteration": iteration, "samples": samples,
+        "return_mean": ret.mean(axis=1).tolist(), "score_mean": score.mean(axis=1).tolist(),
+        "return": ret.tolist(), "score": score.tolist(),
+        "length_mean": np.asarray(evaluation["length"], np.float64).mean(axis=1).tolist(),
+    }  # fmt: skip
+    if "subset" in evaluation:  # the goal space chosen first in each episode (skill methods)
+        line["first_goal_space"] = np.asarray(evaluation["subset"]).tolist()
+    return line
+
+
+def train(
+    config: DownstreamConfig,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    compiler_options: dict | None = None,
+    skill: Skill | None = None,
+) -> DownstreamResult:
+    """Trains the R runs of `config` (see the module doc for the outputs in `out_dir`)."""
+    from hsdjax.train import logging as run_logging
+
+    mr = make_multirun(config, skill, compiler_options)
+    run_cfg = config.run
+    out = Path(out_dir) if out_dir is not None else None
+    ckpt = Checkpointer(out / "checkpoints") if out is not None else None
+    state = mr.init_call()
+    config_json = config.to_json()
+    if resume:
+        if ckpt is None or ckpt.latest_step() is None:
+            raise ValueError(f"--resume: no checkpoint found under {out}")
+        saved = ckpt.saved_config()
+        current = json.loads(json.dumps(config_json))
+        # Only the run's length may change; the rest must match what the checkpoint was.
+        saved["run"].pop("iterations", None)
+        current["run"].pop("iterations", None)
+        diff = sorted(k for k in saved.keys() | current.keys() if saved.get(k) != current.get(k))
+        if diff:
+            raise ValueError(f"--resume with a different configuration (fields {diff})")
+        state = ckpt.restore(state)
+    logger = run_logging.RunLogger(out, config_json, progress=progress) if out else None
+
+    evaluations: list[dict] = []
+    last_eval = None
+    t_start = time.perf_counter()
+    it = int(np.asarray(state.iteration).reshape(-1)[0])
+    start_iter = it
+    try:
+        while it < run_cfg.iterations:
+            length = min(run_cfg.chunk_iterations, run_cfg.iterations - it)
+            t0 = time.perf_counter()
+            state, stats = mr.chunk_call(state, length)
+            stats = jax.device_get(stats)
+            dt = time.perf_counter() - t0
+            it = int(np.asarray(state.iteration).reshape(-1)[0])
+            samples = int(np.asarray(state.samples).reshape(-1)[0])
+            record = {k: float(np.mean(v)) for k, v in stats.items()}
+            record.update(
+                iteration=it, samples=samples, runs=mr.num_runs, chunk_s=dt,
+                env_steps_per_s=mr.num_runs * length * run_cfg.samples_per_iter / dt,
+                updates_per_s=mr.num_runs * length * run_cfg.updates_per_iter / dt,
+            )  # fmt: skip
+            bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
+            if bad:
+                record["nonfinite_metrics"] = ",".join(bad)
+            due_eval = (run_cfg.eval_every and it % run_cfg.eval_every < length) or (
+                it >= run_cfg.iterations
+            )
+            if due_eval:
+                key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
+                last_eval = mr.eval_call(state, key)
+                line = evaluation_line(last_eval, it, samples)
+                evaluations.append(line)
+                record["eval/return_mean"] = float(np.mean(line["return_mean"]))
+                record["eval/return_std_over_runs"] = float(np.std(line["return_mean"]))
+                record["eval/score_mean"] = float(np.mean(line["score_mean"]))
+                if out is not None:
+                    with open(out / "evaluations.jsonl", "a") as f:
+                        f.write(json.dumps(line) + "\n")
+            if logger is not None:
+                logger.log(record, done_iters=it - start_iter,
+                           total_iters=run_cfg.iterations - start_iter)  # fmt: skip
+            elif progress:
+                print(f"iter {it}/{run_cfg.iterations} samples {samples} x {mr.num_runs} runs "
+                      f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
+            due_ckpt = config.checkpoint_every and it % config.checkpoint_every < length
+            if ckpt is not None and (due_ckpt or it >= run_cfg.iterations):
+                if not _finite(state.agent):
+                    raise FloatingPointError(
+                        f"non-finite parameters at iteration {it}: not checkpointed "
+                        f"(the last good checkpoint is step {ckpt.latest_step()})"
+                    )
+                ckpt.save(it, state, config_json)
+    finally:
+        if ckpt is not None:
+            ckpt.close()
+        if logger is not None:
+            logger.close()
+    wall = time.perf_counter() - t_start
+    if out is not None and last_eval is not None:
+        final = {**config_json, **evaluations[-1], "eval_seed": EVAL_SEED, "wall_clock_s": wall}
+        (out / "final_evaluation.json").write_text(json.dumps(final, indent=1))
+    return DownstreamResult(config, state, last_eval, evaluations, out, wall, mr)
+
+
+__all__ = [
+    "METHODS",
+    "DownstreamConfig",
+    "DownstreamResult",
+    "MultiRun",
+    "RunView",
+    "evaluation_line",
+    "make_config",
+    "make_multirun",
+    "train",
+]
