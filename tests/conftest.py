@@ -26,3 +26,34 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
+_CACHE_OPTIONS = (
+    "jax_compilation_cache_dir",
+    "jax_persistent_cache_min_compile_time_secs",
+    "jax_persistent_cache_min_entry_size_bytes",
+)
+
+
+@pytest.fixture(scope="module")
+def module_compilation_cache(tmp_path_factory):
+    """A persistent compilation cache for one module: runs of the same programs (e.g. a run and
+    its resumed copy) compile once. Without jax's (private) cache reset the runs just compile
+    again, more slowly. Use with `pytestmark = pytest.mark.usefixtures(...)`."""
+    import jax  # not at the top: XLA_FLAGS above must be set before JAX starts
+
+    try:
+        from jax._src import compilation_cache
+
+        old = {name: getattr(jax.config, name) for name in _CACHE_OPTIONS}
+        new = (str(tmp_path_factory.mktemp("jax_cache")), 0.0, 0)
+        for name, value in zip(_CACHE_OPTIONS, new, strict=True):
+            jax.config.update(name, value)
+        compilation_cache.reset_cache()
+    except (ImportError, AttributeError):
+        yield
+        return
+    yield
+    for name, value in old.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()

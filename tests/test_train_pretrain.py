@@ -31,33 +31,8 @@ from hsdjax.train.pretrain import Pretrainer
 NUM_SPACES = 31
 
 
-_CACHE_OPTIONS = (
-    "jax_compilation_cache_dir",
-    "jax_persistent_cache_min_compile_time_secs",
-    "jax_persistent_cache_min_entry_size_bytes",
-)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _shared_compilation_cache(tmp_path_factory):
-    """The three runs compile the same functions (the chunk, the evaluation, the state's init):
-    a persistent compilation cache, for this module only, compiles them once instead of three
-    times. Without jax's (private) cache reset the runs just compile again, more slowly."""
-    try:
-        from jax._src import compilation_cache
-
-        old = {name: getattr(jax.config, name) for name in _CACHE_OPTIONS}
-        new = (str(tmp_path_factory.mktemp("jax_cache")), 0.0, 0)
-        for name, value in zip(_CACHE_OPTIONS, new, strict=True):
-            jax.config.update(name, value)
-        compilation_cache.reset_cache()
-    except (ImportError, AttributeError):
-        yield
-        return
-    yield
-    for name, value in old.items():
-        jax.config.update(name, value)
-    compilation_cache.reset_cache()
+# The three runs compile the same functions (the chunk, the evaluation, the state's init).
+pytestmark = pytest.mark.usefixtures("module_compilation_cache")
 
 
 def _run(config, out_dir, resume=False):

@@ -237,7 +237,7 @@ class MultiRun(CompiledCalls):
     def init_call(self) -> Any:
         """The R runs' initial state; every leaf its own buffer (the chunk donates it)."""
         state = self._call("init", jax.jit(self.init), (self.keys(), self._allowed()))
-        return jax.tree.map(jnp.copy, state)
+        return self._call("copy", jax.jit(lambda s: jax.tree.map(jnp.copy, s)), (state,))
 
     @functools.cached_property
     def _chunk_jit(self):
@@ -327,11 +327,18 @@ def train(
     progress: bool = True,
     compiler_options: dict | None = None,
     skill: Skill | None = None,
+    multirun: MultiRun | None = None,
 ) -> DownstreamResult:
-    """Trains the R runs of `config` (see the module doc for the outputs in `out_dir`)."""
+    """Trains the R runs of `config` (see the module doc for the outputs in `out_dir`).
+
+    `multirun`: the `result.multirun` of an earlier call with the same config, to reuse its
+    compiled programs (e.g. resuming in the same process) instead of tracing them again.
+    """
     from hsdjax.train import logging as run_logging
 
-    mr = make_multirun(config, skill, compiler_options)
+    if multirun is not None and multirun.config != config:
+        raise ValueError("multirun was built for another configuration")
+    mr = multirun or make_multirun(config, skill, compiler_options)
     run_cfg = config.run
     out = Path(out_dir) if out_dir is not None else None
     ckpt = Checkpointer(out / "checkpoints") if out is not None else None

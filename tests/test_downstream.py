@@ -1,0 +1,222 @@
+"""The downstream driver (every method, R vmapped runs): run specs and goal-space masks, the
+HSD-Bandit window by hand, SD* and HSD-Bandit smoke runs, checkpoint + resume equal to an
+uninterrupted run, the NaN guard, and `report` on real run directories.
+
+(HSD-3 and SAC runs through this driver are tested in test_train_hsd3.py and
+test_train_flat_sac.py.)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import shutil
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hsdjax import goal_spaces as gs
+from hsdjax.train import downstream, make_pretrain
+from hsdjax.train import preset as pretrain_preset
+from hsdjax.train.checkpoint import Checkpointer, export_skill
+from hsdjax.train.hsd3 import BanditWindow, make_trainer
+from hsdjax.train.report import report
+
+NAMES = gs.subset_names(gs.walker_goal_space())
+
+
+@pytest.fixture(scope="module")
+def skill_dir(tmp_path_factory):
+    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
+    obs = jnp.zeros((1, trainer.sac.obs_dim))
+    actor_params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)
+    return export_skill(tmp_path_factory.mktemp("skill") / "skill", trainer, actor_params)
+
+
+def _train(config, out, resume=False):
+    with contextlib.redirect_stdout(io.StringIO()):
+        return downstream.train(config, out_dir=out, resume=resume)
+
+
+# -- configuration (nothing compiles) ----------------------------------------------------------
+
+
+def test_runs_and_goal_space_masks(skill_dir):
+    make = lambda m, **kw: downstream.make_config(m, preset="smoke", skill=skill_dir, **kw)  # noqa: E731
+    hsd3 = make("hsd3", seeds=3)
+    assert hsd3.runs() == [{"seed": s, "goal_space": None} for s in (0, 1, 2)]
+    np.testing.assert_array_equal(hsd3.allowed(), np.ones((3, 31)))
+    sd = make("sd", seeds=2)
+    full = "height+x+pitch+left_foot+right_foot"
+    assert [r["goal_space"] for r in sd.runs()] == [full, full] and NAMES[-1] == full
+    np.testing.assert_array_equal(sd.allowed(), np.eye(31)[[30, 30]])
+    sweep = make("sd_star", seeds=2, goal_spaces=("x", "pitch"))
+    assert sweep.runs() == [
+        {"seed": 0, "goal_space": "x"}, {"seed": 1, "goal_space": "x"},
+        {"seed": 0, "goal_space": "pitch"}, {"seed": 1, "goal_space": "pitch"},
+    ]  # fmt: skip
+    np.testing.assert_array_equal(sweep.allowed(), np.eye(31)[[1, 1, 2, 2]])
+    assert len(make("sd_star").runs()) == 31
+    two = make("hsd_bandit", goal_spaces=("x", "height+pitch"))
+    assert two.runs() == [{"seed": 0, "goal_space": "x|height+pitch"}]
+    assert two.allowed()[0].sum() == 2 and two.allowed()[0, NAMES.index("height+pitch")] == 1
+    assert downstream.make_config("sac", preset="smoke", seeds=2).runs()[1]["seed"] == 1
+    assert make("sd").run.method == "sd" and make("sd_star").run.method == "sd"
+    assert make("hsd_bandit").run.agent_config().critic_input == "plain"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(method="hsd4"), "unknown method 'hsd4'"),
+        (dict(method="sd", goal_spaces=("x", "pitch")), "SD trains one goal space"),
+        (dict(method="sd", goal_spaces=("z",)), r"unknown goal space\(s\) \['z'\]"),
+        (dict(method="sd_star", goal_spaces=("x", "x")), "duplicates"),
+        (dict(method="sac", goal_spaces=("x",)), "no goal spaces"),
+        (dict(method="hsd3", seeds=0), "seeds=0"),
+        (dict(method="hsd3", skill=None), "needs a pre-trained skill"),
+        (dict(method="hsd3", batch_size=-1), "batch_size=-1"),
+    ],
+)
+def test_config_errors(skill_dir, kwargs, match):
+    kwargs = {"skill": skill_dir, **kwargs}
+    if kwargs["method"] == "sac":
+        kwargs.pop("skill")
+    with pytest.raises(ValueError, match=match):
+        downstream.make_config(preset="smoke", **kwargs)
+
+
+def test_bandit_window_by_hand():
+    w = BanditWindow.empty(4)
+    # Two episodes end at once (arms 2 and 0), then three more: the window keeps the last 4.
+    w = w.add(jnp.array([True, False, True]), jnp.array([2, 1, 0]), jnp.array([1.0, 9.0, 3.0]))
+    mean, count = w.means(3)
+    np.testing.assert_allclose(mean, [3.0, 0.0, 1.0])
+    np.testing.assert_array_equal(count, [1, 0, 1])
+    w = w.add(jnp.array([True, True, True]), jnp.array([1, 1, 2]), jnp.array([5.0, 7.0, -1.0]))
+    mean, count = w.means(3)  # slots: (2, 1.0) was overwritten by the fifth entry
+    np.testing.assert_array_equal(count, [1, 2, 1])
+    np.testing.assert_allclose(mean, [3.0, 6.0, -1.0])
+    assert int(w.best_arm(jnp.ones(3))) == 1
+    assert int(w.best_arm(jnp.array([1.0, 0.0, 1.0]))) == 0  # arm 1 not allowed
+    # An empty window falls back to the first allowed arm.
+    assert int(BanditWindow.empty(4).best_arm(jnp.array([0.0, 0.0, 1.0]))) == 2
+
+
+def test_bandit_evaluates_its_best_arm(skill_dir):
+    from hsdjax.train.checkpoint import load_skill
+
+    skill = load_skill(skill_dir)
+    config = downstream.make_config("hsd_bandit", preset="smoke", skill=skill_dir).run
+    trainer = make_trainer(config, skill)  # builds the environment; compiles nothing
+    window = BanditWindow.empty(8).add(
+        jnp.ones(3, bool), jnp.array([4, 7, 4]), jnp.array([2.0, 3.0, 6.0])
+    )
+    ts = types.SimpleNamespace(bandit=window, agent=types.SimpleNamespace(allowed=jnp.ones(31)))
+    np.testing.assert_array_equal(trainer.eval_allowed(ts), np.eye(31)[4])  # mean 4 > 3
+    hsd3 = make_trainer(downstream.make_config("hsd3", preset="smoke", skill=skill_dir).run, skill)
+    np.testing.assert_array_equal(hsd3.eval_allowed(ts), np.ones(31))
+
+
+# -- runs --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sd_star(skill_dir, tmp_path_factory):
+    """SD* over two goal spaces, one seed each, in one program; checkpoint every 3 iterations."""
+    out = tmp_path_factory.mktemp("sd_star")
+    config = downstream.make_config(
+        "sd_star", preset="smoke", skill=skill_dir, goal_spaces=("x", "height+pitch"),
+        checkpoint_every=3,
+    )  # fmt: skip
+    return _train(config, out), out
+
+
+def test_sd_star_runs_each_goal_space_alone(sd_star):
+    result, out = sd_star
+    rows = jax.device_get(result.state.replay.data)
+    size = np.asarray(result.state.replay.size)
+    for r, name in enumerate(("x", "height+pitch")):
+        subsets = rows["action_subset"][r, : size[r]]
+        assert np.all(subsets == NAMES.index(name)), name  # warm-up included
+        mask = np.asarray(gs.walker_goal_space().subsets)[NAMES.index(name)]
+        assert np.all(rows["action_goal"][r, : size[r]][:, mask == 0] == 0)
+    final = json.loads((out / "final_evaluation.json").read_text())
+    assert final["method"] == "sd_star" and len(final["return_mean"]) == 2
+    first = [[1, 1], [NAMES.index("height+pitch")] * 2]
+    assert np.all(np.asarray(final["first_goal_space"]) == first)
+    for leaf in jax.tree.leaves(result.state.agent):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf)))
+    lines = (out / "evaluations.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [3, 6]
+
+
+def test_resume_matches_uninterrupted_run(sd_star, tmp_path):
+    # A copy of the run as if killed after its step-3 checkpoint, resumed to the end (with the
+    # compiled programs of the first run: the same configuration).
+    result, out = sd_star
+    killed = tmp_path / "killed"
+    shutil.copytree(out, killed)
+    shutil.rmtree(killed / "checkpoints" / "6")
+    assert Checkpointer(killed / "checkpoints").latest_step() == 3
+    resumed = downstream.train(result.config, out_dir=killed, resume=True, progress=False,
+                               multirun=result.multirun)  # fmt: skip
+    for a, b in zip(jax.tree.leaves(result.state.agent), jax.tree.leaves(resumed.state.agent),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(resumed.state.iteration), [6, 6])
+    assert resumed.evaluations[-1]["return"] == result.evaluations[-1]["return"]
+    other = dataclasses.replace(result.config, goal_spaces=("x",))
+    with pytest.raises(ValueError, match="different configuration"):
+        downstream.train(other, out_dir=killed, resume=True, progress=False)
+    with pytest.raises(ValueError, match="another configuration"):
+        downstream.train(other, out_dir=killed, multirun=result.multirun)
+
+
+def test_non_finite_parameters_are_not_checkpointed(sd_star, tmp_path, monkeypatch):
+    result, _ = sd_star
+    chunk_call = downstream.MultiRun.chunk_call
+
+    def poisoned(self, state, length):
+        state, stats = chunk_call(self, state, length)
+        bad = jax.tree.map(lambda x: x * jnp.nan, state.agent.critic_params)
+        return state.replace(agent=state.agent.replace(critic_params=bad)), stats
+
+    monkeypatch.setattr(downstream.MultiRun, "chunk_call", poisoned)
+    with pytest.raises(FloatingPointError, match="non-finite parameters at iteration 3"):
+        downstream.train(result.config, out_dir=tmp_path / "nan", progress=False,
+                         multirun=result.multirun)  # fmt: skip
+    assert Checkpointer(tmp_path / "nan" / "checkpoints").latest_step() is None
+
+
+def test_hsd_bandit_run_and_report(skill_dir, sd_star, tmp_path):
+    out = tmp_path / "bandit"
+    config = downstream.make_config("hsd_bandit", preset="smoke", skill=skill_dir, seeds=2)
+    result = _train(config, out)
+    window = jax.device_get(result.state.bandit)
+    # Every finished training episode is in the window (fewer than its 500 slots here).
+    episodes = sum(json.loads(x)["train/episodes"] * 2 for x in
+                   (out / "metrics.jsonl").read_text().splitlines())  # fmt: skip
+    assert window.filled.sum() == episodes > 0
+    for leaf in jax.tree.leaves(result.state.agent):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert bool(jnp.all(jnp.isfinite(leaf)))
+    # The evaluated goal space is the bandit's best arm, per run.
+    best = [int(BanditWindow(*[jnp.asarray(getattr(window, f)[r]) for f in
+                               ("arm", "value", "filled", "pos")]).best_arm(jnp.ones(31)))
+            for r in range(2)]  # fmt: skip
+    assert result.evaluations[-1]["first_goal_space"] == [[b] * 2 for b in best]
+    # The report reads real run directories: HSD-Bandit and the SD* sweep on hurdles.
+    summary = report([out, sd_star[1]], tmp_path / "report", plot=False)
+    table = (tmp_path / "report" / "table.md").read_text()
+    assert "HSD-Bandit" in table and "SD*" in table and summary["groups"] == 2
+    data = json.loads((tmp_path / "report" / "summary.json").read_text())
+    final = data["walker"]["hurdles"]["hsd_bandit"]["final_mean"]
+    assert math.isclose(final, np.mean(result.evaluations[-1]["return_mean"]), abs_tol=1e-9)
