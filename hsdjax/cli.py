@@ -4,11 +4,15 @@
     hsdjax pretrain --robot walker --preset paper --out runs/walker [--resume]
     hsdjax pretrain --robot walker --preset smoke --batch-size 64 --env ctrl_cost=0.001
     hsdjax plot runs/walker                                  # learning curves to PNG
+    hsdjax train --robot walker --task hurdles --method hsd3 --skills runs/walker --seeds 9 \
+        --out runs/hurdles-hsd3          # methods: hsd3 sd sd_star hsd_bandit sac
+    hsdjax report runs/ --out runs/report                    # curves + Table-1 markdown
+    hsdjax pipeline --robot walker --out runs/pipeline       # pre-train, train, report
     hsdjax render --robot walker --task hurdles --out walker_hurdles.mp4   # or .gif, .png (strip)
     hsdjax render --overview --robot walker --out docs/tasks_walker.png    # every task, one grid
 
-Every field of the pre-training configuration is an option (`--batch-size`, `--num-envs`, ...);
-environment hyper-parameters go through `--env NAME=VALUE`.
+Every field of the pre-training and the high-level configurations is an option (`--batch-size`,
+`--num-envs`, ...); environment hyper-parameters go through `--env NAME=VALUE`.
 """
 
 from __future__ import annotations
@@ -29,12 +33,11 @@ def _parse_value(text: str):
         return text
 
 
-def _config_options(parser: argparse.ArgumentParser) -> list[str]:
-    from hsdjax.train.pretrain import SkillPretrainConfig
-
+def _config_options(parser: argparse.ArgumentParser, *classes) -> list[str]:
     names = []
-    for f in dataclasses.fields(SkillPretrainConfig):
-        if f.name in ("robot", "preset", "env_overrides"):
+    fields = {f.name: f for cls in classes for f in dataclasses.fields(cls)}
+    for f in fields.values():
+        if f.name in ("robot", "task", "preset", "method", "env_overrides"):
             continue
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
@@ -47,16 +50,21 @@ def _config_options(parser: argparse.ArgumentParser) -> list[str]:
     return names
 
 
-def cmd_pretrain(args, field_names) -> int:
-    from hsdjax.train.pretrain import preset, pretrain
-
-    overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
+def _env_overrides(args) -> dict:
     env_overrides = {}
     for item in args.env or []:
         if "=" not in item:
             raise SystemExit(f"--env expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
         env_overrides[name] = _parse_value(value)
+    return env_overrides
+
+
+def cmd_pretrain(args, field_names) -> int:
+    from hsdjax.train.pretrain import preset, pretrain
+
+    overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
+    env_overrides = _env_overrides(args)
     if env_overrides:
         base = dict(preset(args.robot, args.preset).env_overrides)
         overrides["env_overrides"] = tuple(sorted({**base, **env_overrides}.items()))
@@ -72,6 +80,81 @@ def cmd_pretrain(args, field_names) -> int:
         success = result.evaluation["success"]
         print(f"done in {result.wall_clock_s:.0f} s: mean success {float(success.mean()):.2f} "
               f"over 31 goal spaces; outputs in {args.out}")  # fmt: skip
+    return 0
+
+
+def _skill_dir(path: str) -> str:
+    """A pre-training run directory (with skill/ inside) or the skill directory itself."""
+    p = Path(path)
+    if (p / "skill" / "skill.json").exists():
+        return str(p / "skill")
+    if (p / "skill.json").exists():
+        return str(p)
+    raise SystemExit(f"hsdjax train: no exported skill at {path} (expected {p}/skill/skill.json "
+                     f"from `hsdjax pretrain --out {path}`, or a skill directory)")  # fmt: skip
+
+
+def cmd_train(args, field_names) -> int:
+    from hsdjax.train import downstream
+
+    overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
+    env_overrides = _env_overrides(args)
+    if env_overrides:
+        overrides["env_overrides"] = tuple(sorted(env_overrides.items()))
+    skill = None
+    if args.method != "sac":
+        if args.skills is None:
+            raise SystemExit(f"hsdjax train: --method {args.method} needs --skills DIR")
+        skill = _skill_dir(args.skills)
+    spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
+    try:
+        config = downstream.make_config(
+            args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=args.seeds,
+            goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every, **overrides,
+        )  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"hsdjax train: {e}") from None
+    runs, run = config.runs(), config.run
+    print(f"{args.method} on {config.robot}/{config.task} ({run.preset}): {len(runs)} runs x "
+          f"{run.total_samples:,} samples, {run.num_envs} environments each", flush=True)
+    result = downstream.train(config, out_dir=args.out, resume=args.resume)
+    if result.evaluations:
+        means = result.evaluations[-1]["return_mean"]
+        print(f"done in {result.wall_clock_s:.0f} s: final mean return per run "
+              f"{[round(m, 3) for m in means]}; outputs in {args.out}")  # fmt: skip
+    return 0
+
+
+def cmd_report(args) -> int:
+    from hsdjax.train.report import report
+
+    try:
+        result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples)
+    except ValueError as e:
+        raise SystemExit(f"hsdjax report: {e}") from None
+    print(Path(result["table"]).read_text())
+    print(f"wrote {result['table']}, {result['curves']}, {result['summary']}")
+    return 0
+
+
+def cmd_pipeline(args) -> int:
+    from hsdjax.train import pipeline
+
+    overrides = {}
+    if args.tasks:
+        overrides["tasks"] = tuple(args.tasks.split(","))
+    if args.methods:
+        overrides["methods"] = tuple(args.methods.split(","))
+    if args.seeds is not None:
+        overrides["seeds"] = args.seeds
+    try:
+        config = pipeline.preset(args.preset, robot=args.robot, **overrides)
+    except ValueError as e:
+        raise SystemExit(f"hsdjax pipeline: {e}") from None
+    print(f"pipeline {config.preset} for the {config.robot}: skills ({config.pretrain_preset}), "
+          f"then {list(config.methods)} on {list(config.tasks)} with {config.seeds} seeds",
+          flush=True)  # fmt: skip
+    pipeline.run_pipeline(config, args.out)
     return 0
 
 
@@ -146,7 +229,12 @@ def cmd_render(args) -> int:
 
 
 def main(argv=None) -> int:
-    from hsdjax.envs import TASKS
+    from hsdjax.envs import BENCHMARK_TASKS, TASKS
+    from hsdjax.train.downstream import METHODS
+    from hsdjax.train.flat_sac import FlatSACConfig
+    from hsdjax.train.hsd3 import HSD3TrainConfig
+    from hsdjax.train.pipeline import PIPELINE_PRESETS
+    from hsdjax.train.pretrain import SkillPretrainConfig
 
     parser = argparse.ArgumentParser(
         prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -161,7 +249,43 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.add_argument("--env", action="append", metavar="NAME=VALUE",
                    help="environment override, e.g. ctrl_cost=0.001 (repeatable)")  # fmt: skip
-    fields = _config_options(p)
+    fields = _config_options(p, SkillPretrainConfig)
+
+    p_train = sub.add_parser("train", help="a method on a benchmark task, many seeds at once",
+                             description="High-level training (Algorithm 2) and the baselines. "
+                             "Every config field is an option; unknown ones for the method fail.")
+    p_train.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
+    p_train.add_argument("--task", default="hurdles", choices=list(BENCHMARK_TASKS))
+    p_train.add_argument("--method", default="hsd3", choices=list(METHODS))
+    p_train.add_argument("--preset", default="smoke", choices=["paper", "parallel", "smoke"])
+    p_train.add_argument("--skills", default=None,
+                         help="pre-training run directory (or its skill/); not for sac")
+    p_train.add_argument("--seeds", type=int, default=1, help="independent runs in one program")
+    p_train.add_argument("--goal-spaces", default=None,
+                         help="comma-separated goal-space names: SD's one, SD*'s sweep, or "
+                         "those HSD-3 / HSD-Bandit choose from (default: the method's)")
+    p_train.add_argument("--out", required=True, help="run directory")
+    p_train.add_argument("--resume", action="store_true")
+    p_train.add_argument("--checkpoint-every", type=int, default=0,
+                         help="iterations between checkpoints (0: only at the end)")  # fmt: skip
+    p_train.add_argument("--env", action="append", metavar="NAME=VALUE",
+                         help="environment override, e.g. episode_length=500 (repeatable)")
+    train_fields = _config_options(p_train, HSD3TrainConfig, FlatSACConfig)
+
+    p_report = sub.add_parser("report", help="learning curves and a Table-1 markdown table")
+    p_report.add_argument("runs", nargs="+", help="run directories or folders holding them")
+    p_report.add_argument("--out", required=True, help="directory for table.md, curves.png")
+    p_report.add_argument("--metric", default="return", choices=["return", "score"])
+    p_report.add_argument("--at-samples", type=float, default=None,
+                          help="report the evaluation nearest this many samples per run")
+
+    p_pipe = sub.add_parser("pipeline", help="pre-train skills, train the methods, report")
+    p_pipe.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
+    p_pipe.add_argument("--preset", default="tiny", choices=list(PIPELINE_PRESETS))
+    p_pipe.add_argument("--out", default="runs/pipeline")
+    p_pipe.add_argument("--tasks", default=None, help="comma-separated (default: the preset's)")
+    p_pipe.add_argument("--methods", default=None, help="comma-separated (default: the preset's)")
+    p_pipe.add_argument("--seeds", type=int, default=None)
 
     p_plot = sub.add_parser("plot", help="draw a run's learning curves to PNG")
     p_plot.add_argument("run", help="run directory with metrics.jsonl")
@@ -193,6 +317,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.command == "pretrain":
         return cmd_pretrain(args, fields)
+    if args.command == "train":
+        return cmd_train(args, train_fields)
+    if args.command == "report":
+        return cmd_report(args)
+    if args.command == "pipeline":
+        return cmd_pipeline(args)
     if args.command == "plot":
         return cmd_plot(args)
     if args.command == "render":

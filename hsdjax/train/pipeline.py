@@ -1,0 +1,131 @@
+"""The whole study in one call: skill pre-training, then every method on every task, then the
+report (`hsdjax pipeline`).
+
+    out/skills/            the pre-training run (metrics, checkpoints, skill/)
+    out/<task>-<method>/   one downstream run directory per task and method (all seeds)
+    out/report/            curves.png, table.md, summary.json (`hsdjax.train.report`)
+
+Presets (`PIPELINE_PRESETS`): "tiny" (the default: a 2-core CPU in about ten minutes, every stage
+real and nothing learned), "gpu" (one GPU: the `fast` skill preset, HSD-3 and SAC with the
+`parallel` preset on Hurdles, Stairs and PoleBalance, 3 seeds) and "paper" (Table 3 skills, all
+five methods on all seven tasks, Table 5 / appendix E settings, 3 seeds). A stage whose outputs
+exist is skipped (its final_evaluation.json / skill.json), so a stopped pipeline continues where
+it was.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from hsdjax import envs as envs_lib
+from hsdjax.train import downstream
+from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
+from hsdjax.train.pretrain import preset as pretrain_preset
+from hsdjax.train.report import report
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    robot: str = "walker"
+    preset: str = "tiny"
+    pretrain_preset: str = "smoke"
+    pretrain_overrides: tuple[tuple[str, object], ...] = ()
+    train_preset: str = "smoke"
+    train_overrides: tuple[tuple[str, object], ...] = ()
+    tasks: tuple[str, ...] = ("hurdles", "pole_balance")
+    methods: tuple[str, ...] = ("hsd3", "sac")
+    seeds: int = 2
+
+    def validate(self) -> None:
+        if self.robot not in envs_lib.ROBOTS:
+            raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+        bad = [t for t in self.tasks if t not in envs_lib.BENCHMARK_TASKS]
+        if bad or not self.tasks:
+            raise ValueError(
+                f"unknown task(s) {bad}; valid tasks: {list(envs_lib.BENCHMARK_TASKS)}"
+            )
+        bad = [m for m in self.methods if m not in downstream.METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"unknown method(s) {bad}; valid methods: {list(downstream.METHODS)}")
+        self.pretrain_config()
+        for task in self.tasks:
+            for method in self.methods:
+                self.train_config(task, method, skill="<skill>")
+
+    def pretrain_config(self) -> SkillPretrainConfig:
+        return pretrain_preset(self.robot, self.pretrain_preset, **dict(self.pretrain_overrides))
+
+    def train_config(
+        self, task: str, method: str, skill: str | None
+    ) -> downstream.DownstreamConfig:
+        overrides = dict(self.train_overrides)
+        if method == "sac":  # HSD-3's fields that flat SAC does not have are dropped for it
+            from hsdjax.train.flat_sac import FlatSACConfig
+
+            valid = {f.name for f in dataclasses.fields(FlatSACConfig)}
+            overrides = {k: v for k, v in overrides.items() if k in valid}
+        return downstream.make_config(
+            method, robot=self.robot, task=task, preset=self.train_preset, seeds=self.seeds,
+            skill=None if method == "sac" else skill, **overrides,
+        )  # fmt: skip
+
+
+def _tiny(robot: str) -> PipelineConfig:
+    # Compilation is most of a CPU's ten minutes (about a minute per program family): two tasks,
+    # two methods, each run a few hundred steps.
+    return PipelineConfig(
+        robot=robot, preset="tiny",
+        pretrain_preset="smoke", pretrain_overrides=(("iterations", 30), ("eval_every", 15)),
+        train_preset="smoke", train_overrides=(("iterations", 12),),
+        tasks=("hurdles", "pole_balance"), methods=("hsd3", "sac"), seeds=2,
+    )  # fmt: skip
+
+
+PIPELINE_PRESETS = {
+    "tiny": _tiny,
+    "gpu": lambda robot: PipelineConfig(
+        robot=robot, preset="gpu", pretrain_preset="fast",
+        pretrain_overrides=(("time_budget_min", 5.0),), train_preset="parallel",
+        tasks=("hurdles", "stairs", "pole_balance"), methods=("hsd3", "sac"), seeds=3,
+    ),  # fmt: skip
+    "paper": lambda robot: PipelineConfig(
+        robot=robot, preset="paper", pretrain_preset="paper", train_preset="paper",
+        tasks=envs_lib.BENCHMARK_TASKS, methods=downstream.METHODS, seeds=3,
+    ),  # fmt: skip
+}
+
+
+def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
+    if name not in PIPELINE_PRESETS:
+        raise ValueError(f"unknown pipeline preset {name!r}; valid: {list(PIPELINE_PRESETS)}")
+    config = dataclasses.replace(PIPELINE_PRESETS[name](robot), **overrides)
+    config.validate()
+    return config
+
+
+def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = True) -> dict:
+    """Runs every stage (skipping finished ones); returns the report's paths."""
+    config.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "pipeline.json").write_text(json.dumps(dataclasses.asdict(config), indent=1))
+    skills = out / "skills"
+    if not (skills / "skill" / "skill.json").exists():
+        print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
+        pretrain(config.pretrain_config(), out_dir=skills, progress=progress)
+    runs = []
+    for task in config.tasks:
+        for method in config.methods:
+            run_dir = out / f"{task}-{method}"
+            runs.append(run_dir)
+            if (run_dir / "final_evaluation.json").exists():
+                continue
+            print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})",
+                  flush=True)  # fmt: skip
+            train_config = config.train_config(task, method, str(skills / "skill"))
+            downstream.train(train_config, out_dir=run_dir, progress=progress)
+    result = report(runs, out / "report")
+    print(f"== report: {result['table']}", flush=True)
+    return result
