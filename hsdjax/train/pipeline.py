@@ -9,8 +9,8 @@ Presets (`PIPELINE_PRESETS`): "tiny" (the default: a 2-core CPU in about ten min
 real and nothing learned), "gpu" (one GPU: the `fast` skill preset, HSD-3 and SAC with the
 `parallel` preset on Hurdles, Stairs and PoleBalance, 3 seeds) and "paper" (Table 3 skills, all
 five methods on all seven tasks, Table 5 / appendix E settings, 3 seeds). A stage whose outputs
-exist is skipped (its final_evaluation.json / skill.json), so a stopped pipeline continues where
-it was.
+exist is skipped (its final_evaluation.json / skill.json) and one with a checkpoint resumes, so a
+stopped pipeline continues where it was.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ class PipelineConfig:
     tasks: tuple[str, ...] = ("hurdles", "pole_balance")
     methods: tuple[str, ...] = ("hsd3", "sac")
     seeds: int = 2
+    checkpoint_every: int = 0  # high-level iterations between checkpoints (0: only at the end)
 
     def validate(self) -> None:
         if self.robot not in envs_lib.ROBOTS:
@@ -68,7 +69,8 @@ class PipelineConfig:
             overrides = {k: v for k, v in overrides.items() if k in valid}
         return downstream.make_config(
             method, robot=self.robot, task=task, preset=self.train_preset, seeds=self.seeds,
-            skill=None if method == "sac" else skill, **overrides,
+            skill=None if method == "sac" else skill, checkpoint_every=self.checkpoint_every,
+            **overrides,
         )  # fmt: skip
 
 
@@ -93,6 +95,7 @@ PIPELINE_PRESETS = {
     "paper": lambda robot: PipelineConfig(
         robot=robot, preset="paper", pretrain_preset="paper", train_preset="paper",
         tasks=envs_lib.BENCHMARK_TASKS, methods=downstream.METHODS, seeds=3,
+        checkpoint_every=10_000,
     ),  # fmt: skip
 }
 
@@ -105,6 +108,11 @@ def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
     return config
 
 
+def _has_checkpoint(run_dir: Path) -> bool:
+    ckpt = run_dir / "checkpoints"
+    return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
+
+
 def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = True) -> dict:
     """Runs every stage (skipping finished ones); returns the report's paths."""
     config.validate()
@@ -114,7 +122,8 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
     skills = out / "skills"
     if not (skills / "skill" / "skill.json").exists():
         print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
-        pretrain(config.pretrain_config(), out_dir=skills, progress=progress)
+        resume = _has_checkpoint(skills)
+        pretrain(config.pretrain_config(), out_dir=skills, resume=resume, progress=progress)
     runs = []
     for task in config.tasks:
         for method in config.methods:
@@ -125,7 +134,8 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
             print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})",
                   flush=True)  # fmt: skip
             train_config = config.train_config(task, method, str(skills / "skill"))
-            downstream.train(train_config, out_dir=run_dir, progress=progress)
+            downstream.train(train_config, out_dir=run_dir, resume=_has_checkpoint(run_dir),
+                             progress=progress)  # fmt: skip
     result = report(runs, out / "report")
     print(f"== report: {result['table']}", flush=True)
     return result
