@@ -66,7 +66,7 @@ def bench(args, seeds: int, skill: str) -> dict:
         "budget_samples_per_seed": args.budget,
         "projected_hours_for_budget": round(args.budget / per_seed / 3600, 2),
         "peak_device_bytes": mem.get("peak_bytes_in_use"),
-        "losses_finite": bool(all(jnp.isfinite(v) for v in jax.tree.leaves(stats))),
+        "losses_finite": all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(stats)),
     }  # fmt: skip
     print(f"{seeds} seeds: {row['samples_per_s_total']:,} samples/s "
           f"({row['samples_per_s_per_seed']:,} per seed), {args.budget:,} samples per seed in "

@@ -12,6 +12,11 @@ by row), then take T steps. Every scenario below is a row of that one batch:
   row 5: untouched reset                                               -> observations vs course
   row 7 (most tasks): two steps before the time limit                 -> done, not terminal
 
+CI time: the Humanoid's Limbo, HurdlesLimbo and Gaps programs (about 70 s of compilation each on
+a CPU) run only with HSDJAX_TEST_ALL_TASKS=1. Their task code is shared with the Walker's, which
+runs always, and with the Humanoid's Hurdles and Stairs (the obstacle line, the corridor walls, the
+relative height); their Humanoid course ranges are checked in `test_course_randomization`.
+
 Obstacle scenarios lift the robot 0.3 m and make the course harmless (low hurdles, high bars)
 so that no contact interferes with the scripted motion. Expected values come from the appendix
 and the reference, typed in here.
@@ -20,6 +25,7 @@ and the reference, typed in here.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -32,16 +38,26 @@ import hsdjax.envs as envs
 B, T = 8, 3
 
 
+ALL_TASKS = bool(os.environ.get("HSDJAX_TEST_ALL_TASKS"))
+OPT_IN = {("humanoid", "limbo"), ("humanoid", "hurdles_limbo"), ("humanoid", "gaps")}
+
+
+def _marks(robot, task):
+    marks = [pytest.mark.xdist_group(f"{robot}-{task}")]
+    if (robot, task) in OPT_IN:
+        marks.append(pytest.mark.skipif(not ALL_TASKS, reason="HSDJAX_TEST_ALL_TASKS=1 runs it"))
+    return marks
+
+
 def pairs(tasks=envs.BENCHMARK_TASKS):
     """(robot, task) parameters, grouped so that pytest-xdist runs all tests of one pair (which
     share its compiled program) in one worker (`--dist loadgroup`)."""
-    return [pytest.param(r, t, marks=pytest.mark.xdist_group(f"{r}-{t}"), id=f"{r}-{t}")
+    return [pytest.param(r, t, marks=_marks(r, t), id=f"{r}-{t}")
             for t in tasks for r in envs.ROBOTS]  # fmt: skip
 
 
 def robots(task):
-    return [pytest.param(r, marks=pytest.mark.xdist_group(f"{r}-{task}"), id=r)
-            for r in envs.ROBOTS]  # fmt: skip
+    return [pytest.param(r, marks=_marks(r, task), id=r) for r in envs.ROBOTS]
 
 
 PAIRS = pairs()
