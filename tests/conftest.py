@@ -35,11 +35,12 @@ _CACHE_OPTIONS = (
 )
 
 
-@pytest.fixture(scope="module")
-def module_compilation_cache(tmp_path_factory):
-    """A persistent compilation cache for one module: runs of the same programs (e.g. a run and
-    its resumed copy) compile once. Without jax's (private) cache reset the runs just compile
-    again, more slowly. Use with `pytestmark = pytest.mark.usefixtures(...)`."""
+@pytest.fixture(scope="session")
+def compilation_cache(tmp_path_factory):
+    """A persistent compilation cache for the rest of this (xdist worker's) session: runs of the
+    same programs (a run and its resumed copy; HSD-3, SD and HSD-Bandit, which differ only in
+    data) compile once. Without jax's (private) cache reset the runs just compile again, more
+    slowly. Use with `pytestmark = pytest.mark.usefixtures("compilation_cache")`."""
     import jax  # not at the top: XLA_FLAGS above must be set before JAX starts
 
     try:

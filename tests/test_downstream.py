@@ -25,8 +25,15 @@ from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream, make_pretrain
 from hsdjax.train import preset as pretrain_preset
 from hsdjax.train.checkpoint import Checkpointer, export_skill
-from hsdjax.train.hsd3 import BanditWindow, make_trainer
+from hsdjax.train.hsd3 import FAST_COMPILE, BanditWindow, make_trainer
 from hsdjax.train.report import report
+
+# HSD-3 (test_train_hsd3.py), SD* and HSD-Bandit compile the same programs (goal spaces and the
+# uniform choice are data): one worker runs both modules, with one compilation cache.
+pytestmark = [
+    pytest.mark.xdist_group("hsd3_programs"),
+    pytest.mark.usefixtures("compilation_cache"),
+]
 
 NAMES = gs.subset_names(gs.walker_goal_space())
 
@@ -40,8 +47,9 @@ def skill_dir(tmp_path_factory):
 
 
 def _train(config, out, resume=False):
+    # The options of test_train_hsd3.py's run, so that its compiled programs serve these too.
     with contextlib.redirect_stdout(io.StringIO()):
-        return downstream.train(config, out_dir=out, resume=resume)
+        return downstream.train(config, out_dir=out, resume=resume, compiler_options=FAST_COMPILE)
 
 
 # -- configuration (nothing compiles) ----------------------------------------------------------
@@ -68,7 +76,10 @@ def test_runs_and_goal_space_masks(skill_dir):
     assert two.allowed()[0].sum() == 2 and two.allowed()[0, NAMES.index("height+pitch")] == 1
     assert downstream.make_config("sac", preset="smoke", seeds=2).runs()[1]["seed"] == 1
     assert make("sd").run.method == "sd" and make("sd_star").run.method == "sd"
-    assert make("hsd_bandit").run.agent_config().critic_input == "plain"
+    bandit = make("hsd_bandit")
+    assert bandit.run.agent_config().critic_input == "channels"  # appendix E
+    assert bandit.run.agent_config().task_choice == "uniform"
+    assert make("hsd_bandit", critic_input="plain").run.agent_config().critic_input == "plain"
 
 
 @pytest.mark.parametrize(
@@ -118,10 +129,12 @@ def test_bandit_evaluates_its_best_arm(skill_dir):
     window = BanditWindow.empty(8).add(
         jnp.ones(3, bool), jnp.array([4, 7, 4]), jnp.array([2.0, 3.0, 6.0])
     )
-    ts = types.SimpleNamespace(bandit=window, agent=types.SimpleNamespace(allowed=jnp.ones(31)))
+    agent = types.SimpleNamespace(allowed=jnp.ones(31), uniform=jnp.float32(1))
+    ts = types.SimpleNamespace(bandit=window, agent=agent)
     np.testing.assert_array_equal(trainer.eval_allowed(ts), np.eye(31)[4])  # mean 4 > 3
-    hsd3 = make_trainer(downstream.make_config("hsd3", preset="smoke", skill=skill_dir).run, skill)
-    np.testing.assert_array_equal(hsd3.eval_allowed(ts), np.ones(31))
+    # A run whose F was not uniform in training (HSD-3, SD) evaluates its own goal spaces.
+    ts.agent = types.SimpleNamespace(allowed=jnp.ones(31), uniform=jnp.float32(0))
+    np.testing.assert_array_equal(trainer.eval_allowed(ts), np.ones(31))
 
 
 # -- runs --------------------------------------------------------------------------------------

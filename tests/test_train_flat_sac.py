@@ -34,6 +34,9 @@ from hsdjax.train.flat_sac import (
 )
 from hsdjax.train.hsd3 import HSD3Trainer
 
+# The evaluation without shaping is the same program as the one with it.
+pytestmark = pytest.mark.usefixtures("compilation_cache")
+
 BONUS = 0.5
 EXTRA = 3  # hurdles S^+: 3 numbers, first in the observation
 WALKER_QPOS = 8  # S^p starts with the walker's qpos without rootx (9 - 1) ...
@@ -234,19 +237,19 @@ def test_training_metrics_are_unshaped(multi):
     )
 
 
-def test_evaluation_uses_the_fixed_seeds(run):
-    result, _ = run
-    trainer = result.trainer
-    e = result.config.eval_episodes
-    params = result.state.agent.actor_params
-    first = trainer.run_evaluation(params, jax.random.PRNGKey(1))
-    second = trainer.run_evaluation(result.state, jax.random.PRNGKey(2))
+def test_evaluation_uses_the_fixed_seeds(multi):
+    # The driver's compiled evaluation, called again with other keys: the same episodes.
+    result, _ = multi
+    mr, e = result.multirun, result.config.run.eval_episodes
+    first = mr.eval_call(result.state, jax.random.PRNGKey(1))
+    second = mr.eval_call(result.state, jax.random.PRNGKey(2))
     for key in ("return", "score", "length"):
-        assert first[key].shape == (e,)
+        assert first[key].shape == (2, e)
         np.testing.assert_array_equal(first[key], second[key])
         np.testing.assert_array_equal(first[key], result.evaluation[key])
     assert np.all(first["length"] >= 1) and np.all(first["length"] <= EPISODE)
     # Episode i starts from reset(fold_in(PRNGKey(EVAL_SEED), i)), HSD-3's convention.
+    trainer = mr.trainer
     base = jax.random.PRNGKey(EVAL_SEED)
     keys = jnp.stack([jax.random.fold_in(base, i) for i in range(e)])
     np.testing.assert_array_equal(trainer.eval_keys(), keys)
@@ -254,22 +257,22 @@ def test_evaluation_uses_the_fixed_seeds(run):
     np.testing.assert_array_equal(HSD3Trainer.eval_keys(hsd3_like), keys)
     np.testing.assert_array_equal(trainer.eval_keys(50)[:e], keys)
     expected = trainer.reset_call(keys)  # the reset compiled for the training envs (same shape)
-    for a, b in zip(jax.tree.leaves(trainer.eval_states), jax.tree.leaves(expected), strict=True):
+    for a, b in zip(jax.tree.leaves(mr._eval_states), jax.tree.leaves(expected), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_evaluation_ignores_shaping(run):
-    result, _ = run
-    trainer = result.trainer
-    shaped = trainer.run_evaluation(result.state.agent.actor_params)
+def test_evaluation_ignores_shaping(multi):
+    result, _ = multi
+    shaped = result.evaluation
     # Hurdles: return = cleared hurdles - 1 after a fall (the only early end of an episode).
     fell = shaped["length"] < EPISODE
     np.testing.assert_array_equal(shaped["return"], shaped["score"] - fell)
-    plain = make_trainer(dataclasses.replace(result.config, forward_bonus=0.0))
-    key = jax.random.PRNGKey(EVAL_SEED)
-    unshaped = jax.device_get(
-        jax.jit(plain.evaluate_from)(result.state.agent.actor_params, trainer.eval_states, key)
-    )
+    # The same runs evaluated by a driver without shaping (the same program: evaluation never
+    # sees the bonus; the module's compilation cache serves it).
+    config = result.config
+    plain = dataclasses.replace(config, run=dataclasses.replace(config.run, forward_bonus=0.0))
+    key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), config.run.iterations)
+    unshaped = downstream.make_multirun(plain).eval_call(result.state, key)
     for name in ("return", "score", "length"):
         np.testing.assert_array_equal(unshaped[name], shaped[name])
 

@@ -34,6 +34,12 @@ from hsdjax.train.hsd3 import (
     preset,
 )
 
+# The same programs as test_downstream.py's SD* and HSD-Bandit runs: one worker, one cache.
+pytestmark = [
+    pytest.mark.xdist_group("hsd3_programs"),
+    pytest.mark.usefixtures("compilation_cache"),
+]
+
 WALKER = gs.walker_goal_space()
 # Appendix B / walker_goal_space ranges: height, x (delta), pitch, left foot (x, z), right foot.
 LOW = np.array([0.95, -3.0, -1.3, -0.72, -1.3, -0.72, -1.3])
@@ -304,13 +310,15 @@ def test_dense_transitions_match_the_formulas(run):
                 )
 
 
-def test_evaluation_uses_fixed_seeds(run):
-    result, _ = run
-    trainer = result.trainer
-    first = trainer.run_evaluation(result.state, jax.random.PRNGKey(1))
-    second = trainer.run_evaluation(result.state, jax.random.PRNGKey(2))
+def test_evaluation_uses_fixed_seeds(multi):
+    # The driver's compiled evaluation, called again with other keys: the same episodes.
+    result, _ = multi
+    mr, e = result.multirun, result.config.run.eval_episodes
+    trainer = mr.trainer
+    first = mr.eval_call(result.state, jax.random.PRNGKey(1))
+    second = mr.eval_call(result.state, jax.random.PRNGKey(2))
     for key in ("return", "score", "length", "subset"):
-        assert first[key].shape == (result.config.eval_episodes,)
+        assert first[key].shape == (2, e)
         np.testing.assert_array_equal(first[key], second[key])
         np.testing.assert_array_equal(first[key], result.evaluation[key])
     assert np.all(first["length"] >= 1) and np.all(first["length"] <= 20)

@@ -32,7 +32,7 @@ NUM_SPACES = 31
 
 
 # The three runs compile the same functions (the chunk, the evaluation, the state's init).
-pytestmark = pytest.mark.usefixtures("module_compilation_cache")
+pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
 def _run(config, out_dir, resume=False):

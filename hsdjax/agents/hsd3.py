@@ -51,9 +51,11 @@ Where the sources differ, and what is done here:
 
 The same agent runs the single-goal-space and bandit variants (reference 5.2, 5.3): SD is
 ``allowed`` = one goal space (then p_F = 1, H = 0 and log N_allowed = 0, so the losses reduce to
-a plain continuous SAC on g with temperature alpha_c[F]); HSD-Bandit is ``task_choice="uniform"``
-(F uniform over the allowed goal spaces in acting and in the exact expectation, pi_f and alpha_d
-unused) with ``critic_input="plain"``. The training loop picks F at evaluation for the bandit.
+a plain continuous SAC on g with temperature alpha_c[F]: pi_f's logits are masked, so neither it
+nor alpha_d gets a gradient); HSD-Bandit is ``HSD3State.uniform`` = 1 (F uniform over the allowed
+goal spaces in acting and in the exact expectation, pi_f and alpha_d unused). Both are data in the
+state, not compile-time switches, so HSD-3, SD and HSD-Bandit runs share one compiled program.
+The training loop picks F at evaluation for the bandit.
 
 Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = polyak 0.995), as in
 ``sac.py``. ``terminal = 1`` means: do not bootstrap (the training loop sets it when the option's
@@ -131,8 +133,8 @@ class HSD3Config:
     target_entropy_factor_d: float = _static(0.5)  # target_d = factor * log N
     target_entropy_factor_c: float = _static(1.0)  # target_c = -factor (per active dimension)
     matmul_dtype: Any = _static(None)  # None/float32, or jnp.bfloat16 for bf16 matmuls
-    # How F is chosen: "learned" (HSD-3: pi_f trained with the factorized losses) or "uniform"
-    # (HSD-Bandit and SD: F uniform over the allowed goal spaces, pi_f and alpha_d unused).
+    # How `init` sets ``HSD3State.uniform``: "learned" (HSD-3, SD: pi_f and the factorized
+    # losses) or "uniform" (HSD-Bandit: F uniform over the allowed spaces, pi_f, alpha_d unused).
     task_choice: str = _static("learned")
     # The critic's goal input: one channel per goal space (HSD-3, HSD-Bandit per appendix E) or
     # "plain" concat[g, one_hot(F), time] (the published HSD-Bandit's critic, reference 5.2).
@@ -226,6 +228,8 @@ class HSD3State:
     # (N,) 1 for goal spaces F may take, 0 otherwise (all ones for HSD-3; one-hot for SD). Data,
     # not a compile-time constant, so runs with different goal spaces vmap into one program.
     allowed: Array
+    # () 1: F uniform over the allowed goal spaces instead of pi_f (HSD-Bandit's training), 0: pi_f.
+    uniform: Array
 
 
 # ------------------------------------------------------------------------------------------------
@@ -467,10 +471,13 @@ class HSD3:
     def gradient_step(self, objective, params: PyTree, optimizer, opt_state):
         return sac.gradient_step(objective, params, optimizer, opt_state, self.axis_name)
 
-    def init(self, key: Array, allowed: Array | None = None) -> HSD3State:
+    def init(
+        self, key: Array, allowed: Array | None = None, uniform: bool | Array | None = None
+    ) -> HSD3State:
         """Fresh parameters; the target critic starts as a copy of the online critic.
 
-        ``allowed`` (N,): the goal spaces F may take (default all; see ``HSD3State.allowed``).
+        ``allowed`` (N,): the goal spaces F may take (default all; see ``HSD3State.allowed``);
+        ``uniform``: see ``HSD3State.uniform`` (default from ``config.task_choice``).
         """
         k_task, k_goal, k_critic = jax.random.split(key, 3)
         obs = jnp.zeros((1, self.obs_size), jnp.float32)
@@ -498,7 +505,11 @@ class HSD3:
             alpha_opt_state=self.alpha_optimizer.init({"d": log_alpha_d, "c": log_alpha_c}),
             step=jnp.zeros((), jnp.int32),
             allowed=self.check_allowed(allowed),
+            uniform=jnp.asarray(self._uniform(uniform), jnp.float32),
         )
+
+    def _uniform(self, uniform: bool | Array | None) -> bool | Array:
+        return self.config.task_choice == "uniform" if uniform is None else uniform
 
     def check_allowed(self, allowed: Array | None) -> Array:
         """``allowed`` as an (N,) float32 0/1 mask (all ones for None)."""
@@ -512,14 +523,18 @@ class HSD3:
             )
         return allowed
 
-    def task_logits(self, policy_params: PyTree, obs: Array, allowed: Array | None) -> Array:
+    def task_logits(
+        self,
+        policy_params: PyTree,
+        obs: Array,
+        allowed: Array | None,
+        uniform: bool | Array | None = None,
+    ) -> Array:
         """pi_f's logits (..., N) restricted to the allowed goal spaces; constant (uniform over
-        them) for ``task_choice="uniform"``."""
+        them) where ``uniform`` (default from ``config.task_choice``)."""
         allowed = self.check_allowed(allowed) > 0
-        if self.config.task_choice == "uniform":
-            logits = jnp.zeros((*obs.shape[:-1], self.num_subsets), jnp.float32)
-        else:
-            logits = self.task_policy.apply(policy_params["task"], obs).astype(jnp.float32)
+        logits = self.task_policy.apply(policy_params["task"], obs).astype(jnp.float32)
+        logits = jnp.where(jnp.asarray(self._uniform(uniform)) > 0, 0.0, logits)
         return jnp.where(allowed, logits, DISALLOWED_LOGIT)
 
     @staticmethod
@@ -535,6 +550,7 @@ class HSD3:
         key: Array,
         deterministic: bool | Array = False,
         allowed: Array | None = None,
+        uniform: bool | Array | None = None,
     ) -> tuple[Array, Array]:
         """(subset F int32 (...,), goal (..., n) in [-1, 1], 0 outside F) for obs (..., obs_size).
 
@@ -542,7 +558,7 @@ class HSD3:
         head (the published evaluation policy). F is restricted to ``allowed`` (default all).
         """
         k_subset, k_goal = jax.random.split(key)
-        logits = self.task_logits(policy_params, obs, allowed)
+        logits = self.task_logits(policy_params, obs, allowed, uniform)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         sampled_goals, _ = sample_subgoals(k_goal, mean, log_std, self.masks)
         mean_goals = jnp.where(self.masks > 0, deterministic_action(mean), 0.0)
@@ -568,11 +584,11 @@ class HSD3:
     # -- losses ----------------------------------------------------------------------------------
 
     def _all_subsets(
-        self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array, allowed: Array
+        self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array, state
     ):
         """pi_f logits (B, N), per-head goals/log-probs (B, N, n)/(B, N) and Q (K, B, N) at time 0
         for every goal space F (the full expectation over the discrete choice)."""
-        logits = self.task_logits(policy_params, obs, allowed)
+        logits = self.task_logits(policy_params, obs, state.allowed, state.uniform)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         goals, log_prob_c = sample_subgoals(key, mean, log_std, self.masks)
         onehots = jnp.eye(self.num_subsets, dtype=jnp.float32)
@@ -589,7 +605,7 @@ class HSD3:
         """Critic target y (B,) with g^F ~ pi_g(s') drawn with ``key`` and the target critic."""
         batch = as_batch(batch)
         logits, _, log_prob_c, q = self._all_subsets(
-            state.policy_params, state.target_critic_params, batch.next_obs, key, state.allowed
+            state.policy_params, state.target_critic_params, batch.next_obs, key, state
         )
         return critic_target(
             batch.reward.astype(jnp.float32),
@@ -630,7 +646,7 @@ class HSD3:
 
         def actor_objective(params: PyTree) -> tuple[Array, tuple[Array, Array]]:
             logits, _, log_prob_c, q_pi = self._all_subsets(
-                params, critic_params, batch.obs, k_actor, state.allowed
+                params, critic_params, batch.obs, k_actor, state
             )
             loss = actor_loss(logits, q_pi, log_prob_c, alpha_c, alpha_d, log_n)
             return loss, (logits, log_prob_c)
@@ -646,8 +662,7 @@ class HSD3:
             # target_d = factor * log(number of allowed goal spaces): target_entropy_d for all N.
             target_d = self.config.target_entropy_factor_d * log_n
             loss_d = alpha_d_loss(log_alpha["d"], entropy_d, target_d)
-            if self.config.task_choice == "uniform":  # no discrete policy: alpha_d stays put
-                loss_d = 0.0 * loss_d
+            loss_d = (1.0 - state.uniform) * loss_d  # no discrete policy: alpha_d stays put
             return loss_c + loss_d, (loss_c, loss_d)
 
         log_alpha, alpha_opt_state, _, (loss_c, loss_d) = self.gradient_step(
@@ -670,6 +685,7 @@ class HSD3:
             alpha_opt_state=alpha_opt_state,
             step=state.step + 1,
             allowed=state.allowed,
+            uniform=state.uniform,
         )
         metrics = self._mean(
             {

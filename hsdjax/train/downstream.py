@@ -181,15 +181,19 @@ class MultiRun(CompiledCalls):
     def num_runs(self) -> int:
         return len(self.config.runs())
 
-    def _init_one(self, key, env_states, allowed):
+    def _init_one(self, key, env_states, per_run):
         if self.config.method == "sac":
             return self.trainer.init_from_envs(key, env_states)
-        return self.trainer.init_from_envs(key, env_states, allowed)
+        return self.trainer.init_from_envs(key, env_states, per_run["allowed"], per_run["uniform"])
 
-    def _allowed(self) -> jax.Array:
+    def _allowed(self) -> dict[str, jax.Array]:
+        """Per run, as data (so HSD-3, SD and HSD-Bandit share one program): the goal-space mask
+        and whether F is uniform in training (HSD-Bandit)."""
+        r = self.num_runs
         if self.config.method == "sac":
-            return jnp.zeros((self.num_runs, 1), jnp.float32)  # unused
-        return jnp.asarray(self.config.allowed())
+            return {"allowed": jnp.zeros((r, 1)), "uniform": jnp.zeros((r,))}  # unused
+        uniform = float(self.config.method == "hsd_bandit")
+        return {"allowed": jnp.asarray(self.config.allowed()), "uniform": jnp.full((r,), uniform)}
 
     def keys(self) -> jax.Array:
         return jnp.stack([jax.random.PRNGKey(r["seed"]) for r in self.config.runs()])
@@ -199,7 +203,7 @@ class MultiRun(CompiledCalls):
         one = jax.eval_shape(
             self._init_one, jax.random.PRNGKey(0),
             jax.eval_shape(self.trainer.reset_envs, self.trainer.env_keys(jax.random.PRNGKey(0))),
-            self._allowed()[0],
+            jax.tree.map(lambda x: x[0], self._allowed()),
         )  # fmt: skip
         if hasattr(self.trainer, "run_axes"):
             return self.trainer.run_axes(one)
@@ -342,9 +346,8 @@ def train(
     run_cfg = config.run
     out = Path(out_dir) if out_dir is not None else None
     ckpt = Checkpointer(out / "checkpoints") if out is not None else None
-    state = mr.init_call()
     config_json = config.to_json()
-    if resume:
+    if resume:  # checked before anything compiles
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
         saved = ckpt.saved_config()
@@ -354,7 +357,10 @@ def train(
         current["run"].pop("iterations", None)
         diff = sorted(k for k in saved.keys() | current.keys() if saved.get(k) != current.get(k))
         if diff:
+            ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
+    state = mr.init_call()
+    if resume:
         state = ckpt.restore(state)
     logger = run_logging.RunLogger(out, config_json, progress=progress) if out else None
 

@@ -69,9 +69,9 @@ from hsdjax import envs as envs_lib
 from hsdjax import replay
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import sac as sac_lib
-from hsdjax.train.compiled import FAST_COMPILE, CompiledCalls
+from hsdjax.train.compiled import FAST_COMPILE
 from hsdjax.train.config_checks import check_dtypes, check_ints
-from hsdjax.train.hsd3 import EVAL_SEED
+from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
 
 Array = jax.Array
 
@@ -279,7 +279,7 @@ def forward_velocity_index(robot) -> int:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class FlatSACTrainer(CompiledCalls):
+class FlatSACTrainer(SingleRunTrainer):
     """The pure functions of a flat SAC run (all jittable, vmappable over runs); built by
     `make_trainer`. Compiled versions (once per trainer and argument shapes) are the `*_jit`
     cached properties and the `*_call` / `run_evaluation` helpers."""
@@ -483,16 +483,6 @@ class FlatSACTrainer(CompiledCalls):
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def eval_keys(self, num: int | None = None) -> Array:
-        """Reset keys of the evaluation episodes: episode e uses fold_in(PRNGKey(EVAL_SEED), e)
-        (`hsdjax.train.hsd3.EVAL_SEED`: the same episodes for every method)."""
-        num = self.config.eval_episodes if num is None else num
-        base = jax.random.PRNGKey(EVAL_SEED)
-        return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(num))
-
-    def eval_initial_states(self) -> envs_lib.State:
-        return self.reset_envs(self.eval_keys())
-
     def evaluate_from(self, state, eval_states: envs_lib.State, key: Array) -> dict:
         """Deterministic episodes (tanh of the policy mean) from `eval_states` (one per
         environment) until done or the episode length: per-episode `return` (sum of task
@@ -526,58 +516,6 @@ class FlatSACTrainer(CompiledCalls):
         )  # fmt: skip
         _, _, _, ret, score, length, _ = jax.lax.while_loop(cond, body, init)
         return {"return": ret, "score": score, "length": length}
-
-    def evaluate(self, state, key: Array) -> dict:
-        """Pure evaluation on the fixed seeds (resets included)."""
-        return self.evaluate_from(state, self.eval_initial_states(), key)
-
-    # -- compiled, cached (one compilation per trainer and argument shapes) ------------------
-
-    @functools.cached_property
-    def reset_jit(self):
-        return jax.jit(self.reset_envs)
-
-    @functools.cached_property
-    def init_from_envs_jit(self):
-        return jax.jit(self.init_from_envs)
-
-    @functools.cached_property
-    def chunk_jit(self):
-        return jax.jit(self.chunk, static_argnums=1, donate_argnums=0)
-
-    @functools.cached_property
-    def evaluate_from_jit(self):
-        return jax.jit(self.evaluate_from)
-
-
-    def reset_call(self, keys: Array) -> envs_lib.State:
-        return self._call("reset", self.reset_jit, (keys,))
-
-    @functools.cached_property
-    def eval_states(self) -> envs_lib.State:
-        """The evaluation episodes' initial states, computed once (with `reset_call`, so a run
-        whose num_envs equals eval_episodes compiles the reset once)."""
-        return self.reset_call(self.eval_keys())
-
-    def init_state(self, key: Array) -> FlatSACTrainState:
-        """`init` through the compiled pieces; every leaf its own buffer (donation)."""
-        states = self.reset_call(self.env_keys(key))
-        ts = self._call("init", self.init_from_envs_jit, (key, states))
-        ts = jax.tree.map(jnp.copy, ts)
-        return jax.device_put(ts, jax.devices()[0])
-
-    def chunk_call(self, state: FlatSACTrainState, length: int | None = None):
-        """`chunk(state, length)` compiled (the state is donated)."""
-        length = self.config.chunk_iterations if length is None else length
-        return self._call("chunk", self.chunk_jit, (state,), (length,))
-
-    def run_evaluation(self, state, key: Array | None = None) -> dict[str, np.ndarray]:
-        """Evaluation on the fixed seeds (compiled once per trainer), as host numpy arrays;
-        `state` as in `evaluate_from` (only the actor parameters reach the program)."""
-        params = state.agent.actor_params if isinstance(state, FlatSACTrainState) else state
-        key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
-        args = (params, self.eval_states, key)
-        return jax.device_get(self._call("eval", self.evaluate_from_jit, args))
 
 
 def make_trainer(config: FlatSACConfig, compiler_options: dict | None = None) -> FlatSACTrainer:

@@ -51,7 +51,6 @@ config, which are the dataclass defaults).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any
 
 import jax
@@ -64,13 +63,11 @@ from hsdjax import replay
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
 from hsdjax.train.checkpoint import Skill
-from hsdjax.train.compiled import FAST_COMPILE, CompiledCalls
+from hsdjax.train.compiled import FAST_COMPILE
 from hsdjax.train.config_checks import check_dtypes, check_ints
+from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
 
 Array = jax.Array
-
-# Evaluation episode e always starts from jax.random.fold_in(PRNGKey(EVAL_SEED), e).
-EVAL_SEED = 20211206
 
 
 DEFAULT_ACTION_INTERVAL = 5
@@ -98,6 +95,9 @@ class HSD3TrainConfig:
     # training, the best arm of a sliding-window bandit over episode returns at evaluation, plain
     # critic). Which goal spaces each run may use is given per run (`init(key, allowed)`).
     method: str = "hsd3"
+    # The critic's goal input: one channel per goal space (appendix E, for HSD-3 and HSD-Bandit)
+    # or "plain" (the published HSD-Bandit's critic, reference 5.2).
+    critic_input: str = "channels"
     num_envs: int = 1
     steps_per_iter: int = 50
     updates_per_iter: int = 50
@@ -152,8 +152,8 @@ class HSD3TrainConfig:
             target_entropy_factor_d=self.target_entropy_factor_d,
             target_entropy_factor_c=self.target_entropy_factor_c,
             matmul_dtype=None if self.matmul_dtype == "float32" else jnp.bfloat16,
-            task_choice="learned" if self.method == "hsd3" else "uniform",
-            critic_input="plain" if self.method == "hsd_bandit" else "channels",
+            task_choice="uniform" if self.method == "hsd_bandit" else "learned",
+            critic_input=self.critic_input,
         )  # fmt: skip
 
     def validate(self) -> None:
@@ -184,6 +184,9 @@ class HSD3TrainConfig:
                 f"buffer_size={self.buffer_size}"
             )
         check_dtypes(self)
+        if self.critic_input not in hsd3_lib.CRITIC_INPUTS:
+            raise ValueError(f"critic_input={self.critic_input!r}; valid: "
+                             f"{list(hsd3_lib.CRITIC_INPUTS)}")  # fmt: skip
         self.agent_config()  # HSD3Config checks the learning rates, temperatures, discount, tau
 
     def to_json(self) -> dict:
@@ -349,7 +352,7 @@ def _reward_to_go_weights(gamma: float, c: int) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class HSD3Trainer(CompiledCalls):
+class HSD3Trainer(SingleRunTrainer):
     """The pure functions of a high-level training run (all jittable); built by `make_trainer`.
 
     Jitted versions (compiled once per trainer, shared by the driver and tests) are the
@@ -420,17 +423,22 @@ class HSD3Trainer(CompiledCalls):
         return jnp.ones((n,), jnp.float32)
 
     def init_from_envs(
-        self, key: Array, env_states: envs_lib.State, allowed: Array | None = None
+        self,
+        key: Array,
+        env_states: envs_lib.State,
+        allowed: Array | None = None,
+        uniform: Array | None = None,
     ) -> HSD3TrainState:
         """The initial state around already reset environments (jittable, no physics).
-        `allowed` (N,): the run's goal spaces (default `default_allowed`)."""
+        `allowed` (N,): the run's goal spaces (default `default_allowed`); `uniform`: F uniform
+        in training (default: for HSD-Bandit). Both are data: one program serves every method."""
         cfg = self.config
         n, c = cfg.num_envs, self.interval
         storage = jnp.float32 if cfg.storage_dtype == "float32" else jnp.bfloat16
         k_agent, key = jax.random.split(key)
         allowed = self.default_allowed() if allowed is None else allowed
         return HSD3TrainState(
-            agent=self.agent.init(k_agent, allowed),
+            agent=self.agent.init(k_agent, allowed, uniform),
             skill_params=jax.tree.map(jnp.asarray, self.skill.params),
             replay=replay.init(self.transition_example(), cfg.buffer_size, storage),
             envs=env_states,
@@ -477,12 +485,14 @@ class HSD3Trainer(CompiledCalls):
         cfg, c = self.config, self.interval
         gamma = cfg.discount
         states, option, buf, rb, ep_ret, bandit, key, (policy_params, skill_params), warm = carry
-        allowed = policy_params["allowed"]
+        allowed, uniform = policy_params["allowed"], policy_params["uniform"]
         n = cfg.num_envs
         key, k_act, k_rand, k_ref = jax.random.split(key, 4)
         hl = hier.high_level_observation(states.obs)
         r_subset, r_goal = self.agent.random_action(k_rand, (n,), allowed)
-        p_subset, p_goal = self.agent.act(policy_params["net"], hl, k_act, allowed=allowed)
+        p_subset, p_goal = self.agent.act(
+            policy_params["net"], hl, k_act, allowed=allowed, uniform=uniform
+        )
         subset = jnp.where(warm, r_subset, p_subset)
         goal = jnp.where(warm, r_goal, p_goal)
         nxt, option, new, end = self._control_step(skill_params, states, option, subset, goal)
@@ -558,7 +568,10 @@ class HSD3Trainer(CompiledCalls):
         cfg = self.config
         warm = ts.samples < cfg.warmup_samples
         key, k_collect = jax.random.split(ts.key)
-        policy = {"net": ts.agent.policy_params, "allowed": ts.agent.allowed}
+        policy = {
+            "net": ts.agent.policy_params, "allowed": ts.agent.allowed,
+            "uniform": ts.agent.uniform,
+        }  # fmt: skip
         carry = (
             ts.envs, ts.option, ts.buffer, ts.replay, ts.episode_return, ts.bandit, k_collect,
             (policy, ts.skill_params), warm,
@@ -630,22 +643,12 @@ class HSD3Trainer(CompiledCalls):
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def eval_keys(self, num: int | None = None) -> Array:
-        """Reset keys of the evaluation episodes: episode e uses fold_in(PRNGKey(EVAL_SEED), e)."""
-        num = self.config.eval_episodes if num is None else num
-        base = jax.random.PRNGKey(EVAL_SEED)
-        return jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.arange(num))
-
-    def eval_initial_states(self) -> envs_lib.State:
-        return self.reset_envs(self.eval_keys())
-
     def eval_allowed(self, ts: HSD3TrainState) -> Array:
-        """The goal spaces the deterministic policy may pick: the run's, or for HSD-Bandit the
-        bandit's best arm alone."""
-        if self.config.method == "hsd_bandit":
-            best = ts.bandit.best_arm(ts.agent.allowed)
-            return jax.nn.one_hot(best, self.agent.num_subsets, dtype=jnp.float32)
-        return ts.agent.allowed
+        """The goal spaces the deterministic policy may pick: the run's, or where F was uniform
+        in training (HSD-Bandit) the bandit's best arm alone."""
+        best = ts.bandit.best_arm(ts.agent.allowed)
+        best = jax.nn.one_hot(best, self.agent.num_subsets, dtype=jnp.float32)
+        return jnp.where(ts.agent.uniform > 0, best, ts.agent.allowed)
 
     def evaluate_from(self, ts: HSD3TrainState, states: envs_lib.State, key: Array) -> dict:
         """Deterministic episodes of the run `ts` from `states` (one per environment):
@@ -665,7 +668,7 @@ class HSD3Trainer(CompiledCalls):
             t, states, option, active, ret, score, length, key = carry
             key, k = jax.random.split(key)
             hl = hier.high_level_observation(states.obs)
-            subset, goal = self.agent.act(policy_params, hl, k, True, allowed)
+            subset, goal = self.agent.act(policy_params, hl, k, True, allowed, uniform=0.0)
             nxt, option, _, end = self._control_step(skill_params, states, option, subset, goal)
             option = option.replace(step=jnp.where(end, 0, option.step + 1))
             ret = ret + jnp.where(active, _nan_to_zero(nxt.reward), 0.0)
@@ -680,59 +683,9 @@ class HSD3Trainer(CompiledCalls):
         )  # fmt: skip
         _, _, _, _, ret, score, length, _ = jax.lax.while_loop(cond, body, init)
         first, _ = self.agent.act(
-            policy_params, hier.high_level_observation(states.obs), key, True, allowed
+            policy_params, hier.high_level_observation(states.obs), key, True, allowed, 0.0
         )
         return {"return": ret, "score": score, "length": length, "subset": first}
-
-    def evaluate(self, ts: HSD3TrainState, key: Array) -> dict:
-        """Pure evaluation on the fixed seeds (resets included)."""
-        return self.evaluate_from(ts, self.eval_initial_states(), key)
-
-    # -- compiled, cached (one compilation per trainer and argument shapes) ------------------
-
-    @functools.cached_property
-    def reset_jit(self):
-        return jax.jit(self.reset_envs)
-
-    @functools.cached_property
-    def init_from_envs_jit(self):
-        return jax.jit(self.init_from_envs)
-
-    @functools.cached_property
-    def chunk_jit(self):
-        return jax.jit(self.chunk, static_argnums=1, donate_argnums=0)
-
-    @functools.cached_property
-    def evaluate_from_jit(self):
-        return jax.jit(self.evaluate_from)
-
-
-    def reset_call(self, keys: Array) -> envs_lib.State:
-        return self._call("reset", self.reset_jit, (keys,))
-
-    @functools.cached_property
-    def eval_states(self) -> envs_lib.State:
-        """The evaluation episodes' initial states, computed once (with `reset_call`, so a run
-        whose num_envs equals eval_episodes compiles the reset once)."""
-        return self.reset_call(self.eval_keys())
-
-    def init_state(self, key: Array) -> HSD3TrainState:
-        """`init` through the compiled pieces; every leaf its own buffer (donation)."""
-        states = self.reset_call(self.env_keys(key))
-        ts = self._call("init", self.init_from_envs_jit, (key, states))
-        ts = jax.tree.map(jnp.copy, ts)
-        return jax.device_put(ts, jax.devices()[0])
-
-    def chunk_call(self, state: HSD3TrainState, length: int | None = None):
-        """`chunk(state, length)` compiled (the state is donated)."""
-        length = self.config.chunk_iterations if length is None else length
-        return self._call("chunk", self.chunk_jit, (state,), (length,))
-
-    def run_evaluation(self, ts: HSD3TrainState, key: Array | None = None) -> dict[str, np.ndarray]:
-        """Evaluation on the fixed seeds (compiled once per trainer), as host numpy arrays."""
-        key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
-        args = (ts, self.eval_states, key)
-        return jax.device_get(self._call("eval", self.evaluate_from_jit, args))
 
 
 def check_skill(skill: Skill, env: envs_lib.RobotEnv, robot: str) -> None:

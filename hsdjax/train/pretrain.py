@@ -34,14 +34,13 @@ from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
 from hsdjax.train.config_checks import check_dtypes, check_ints
+from hsdjax.train.single_run import EVAL_SEED  # the same evaluation seeds as every method
 
 Array = jax.Array
 
 # The mesh axis that environments, replay and mini-batches are split over (data parallelism).
 DATA_AXIS = "data"
 
-# Evaluation episodes use these seeds in every evaluation of every run, so numbers compare.
-EVAL_SEED = 20211206
 
 
 @dataclasses.dataclass(frozen=True)
