@@ -12,10 +12,10 @@ by row), then take T steps. Every scenario below is a row of that one batch:
   row 5: untouched reset                                               -> observations vs course
   row 7 (most tasks): two steps before the time limit                 -> done, not terminal
 
-CI time: the Humanoid's Limbo, HurdlesLimbo and Gaps programs (about 70 s of compilation each on
-a CPU) run only with HSDJAX_TEST_ALL_TASKS=1. Their task code is shared with the Walker's, which
-runs always, and with the Humanoid's Hurdles and Stairs (the obstacle line, the corridor walls, the
-relative height); their Humanoid course ranges are checked in `test_course_randomization`.
+CI time: the Humanoid's Limbo, HurdlesLimbo, Gaps and Stairs programs (50-70 s of compilation each
+on a CPU) run only with HSDJAX_TEST_ALL_TASKS=1. Their task code is shared with the Walker's, which
+runs always, and with the Humanoid's Hurdles (the obstacle line, the corridor walls); their
+Humanoid course ranges are checked in `test_course_randomization`.
 
 Obstacle scenarios lift the robot 0.3 m and make the course harmless (low hurdles, high bars)
 so that no contact interferes with the scripted motion. Expected values come from the appendix
@@ -39,7 +39,7 @@ B, T = 8, 3
 
 
 ALL_TASKS = bool(os.environ.get("HSDJAX_TEST_ALL_TASKS"))
-OPT_IN = {("humanoid", "limbo"), ("humanoid", "hurdles_limbo"), ("humanoid", "gaps")}
+OPT_IN = {("humanoid", t) for t in ("limbo", "hurdles_limbo", "gaps", "stairs")}
 
 
 def _marks(robot, task):

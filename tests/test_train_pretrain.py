@@ -58,14 +58,17 @@ def smoke(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def resumed(tmp_path_factory):
-    """Run B: the smoke preset stopped after 3 iterations, then resumed up to 6."""
+    """Run B: the smoke preset stopped after 3 iterations by a time budget of ~0 (the first
+    chunk exceeds it), then resumed up to 6 without one."""
     out = tmp_path_factory.mktemp("resumed")
-    first, _ = _run(preset("walker", "smoke", iterations=3), out)
+    first, _ = _run(preset("walker", "smoke", time_budget_min=1e-9), out)
+    first_final = json.loads((out / "final_evaluation.json").read_text())
+    first_skill = (out / "skill" / "skill.json").exists()
     ckpt = Checkpointer(out / "checkpoints")
     assert ckpt.latest_step() == 3
     ckpt.close()
-    second, printed = _run(preset("walker", "smoke", iterations=6), out, resume=True)
-    return first, second, printed, out
+    second, printed = _run(preset("walker", "smoke"), out, resume=True)
+    return first, second, printed, out, first_final, first_skill
 
 
 # -- the smoke run ---------------------------------------------------------------------------
@@ -206,7 +209,7 @@ def test_plot_run_without_eval_records(tmp_path):
 
 def test_resume_matches_uninterrupted_run(smoke, resumed):
     a = smoke[0].state
-    first, second, printed, out = resumed
+    first, second, printed, out, _, _ = resumed
     b = second.state
     assert int(first.state.iteration) == 3
     assert int(b.iteration) == int(a.iteration) == 6
@@ -234,18 +237,13 @@ def test_resume_matches_uninterrupted_run(smoke, resumed):
     assert load_skill(out / "skill").config["train_config"]["iterations"] == 6
 
 
-def test_time_budget_stops_after_the_chunk_that_exceeds_it(tmp_path):
-    # A budget of ~0 is exceeded by the first chunk (3 of 6 iterations): the run stops there and
-    # still evaluates, checkpoints and exports as at the end.
-    out = tmp_path / "budget"
-    result, _ = _run(preset("walker", "smoke", time_budget_min=1e-9), out)
-    assert int(result.state.iteration) == 3
-    final = json.loads((out / "final_evaluation.json").read_text())
-    assert final["iteration"] == 3 and final["stopped_by_time_budget"] is True
-    assert (out / "skill" / "skill.json").exists()
-    ckpt = Checkpointer(out / "checkpoints")
-    assert ckpt.latest_step() == 3
-    ckpt.close()
+def test_time_budget_stops_after_the_chunk_that_exceeds_it(resumed):
+    # Run B's first part: a budget of ~0 is exceeded by the first chunk (3 of 6 iterations); the
+    # run stops there and still evaluates, checkpoints (see the fixture) and exports.
+    first, _, _, _, first_final, first_skill = resumed
+    assert int(first.state.iteration) == 3 and first.config.iterations == 6
+    assert first_final["iteration"] == 3 and first_final["stopped_by_time_budget"] is True
+    assert first_skill
 
 
 def test_resume_refuses_other_config(resumed, monkeypatch):
