@@ -3,6 +3,8 @@ value is named with what it must be, before anything compiles."""
 
 from __future__ import annotations
 
+import dataclasses
+
 DTYPES = ("float32", "bfloat16")
 
 
@@ -20,3 +22,15 @@ def check_dtypes(config, names=("storage_dtype", "matmul_dtype")) -> None:
         value = getattr(config, name)
         if value not in DTYPES:
             raise ValueError(f"{name}={value!r}; valid choices: 'float32', 'bfloat16'")
+
+
+def with_overrides(config, overrides: dict):
+    """`config` with the fields in `overrides` replaced, validated; an unknown field is named
+    with the valid ones."""
+    valid = [f.name for f in dataclasses.fields(config)]
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown config field(s) {unknown}; valid fields: {valid}")
+    config = dataclasses.replace(config, **overrides)
+    config.validate()
+    return config

@@ -64,7 +64,7 @@ from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
 from hsdjax.train.checkpoint import Skill
 from hsdjax.train.compiled import FAST_COMPILE
-from hsdjax.train.config_checks import check_dtypes, check_ints
+from hsdjax.train.config_checks import check_dtypes, check_ints, with_overrides
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
 
 Array = jax.Array
@@ -247,14 +247,7 @@ PRESET_NAMES = ("paper", "parallel", "smoke")
 def preset(name: str, robot: str = "walker", task: str = "hurdles", **overrides) -> HSD3TrainConfig:
     """A named preset for `robot` on `task`, with field overrides (`method=` included);
     validated."""
-    config = _preset(name, robot, task)
-    valid = [f.name for f in dataclasses.fields(config)]
-    unknown = sorted(set(overrides) - set(valid))
-    if unknown:
-        raise ValueError(f"unknown config field(s) {unknown}; valid fields: {valid}")
-    config = dataclasses.replace(config, **overrides)
-    config.validate()
-    return config
+    return with_overrides(_preset(name, robot, task), overrides)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ from hsdjax import goal_spaces as gs
 from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
-from hsdjax.train.config_checks import check_dtypes, check_ints
+from hsdjax.train.config_checks import check_dtypes, check_ints, with_overrides
 from hsdjax.train.single_run import EVAL_SEED  # the same evaluation seeds as every method
 
 Array = jax.Array
@@ -201,14 +201,7 @@ def preset(robot: str, name: str, **overrides) -> SkillPretrainConfig:
     """A named preset for `robot`, with field overrides; validated."""
     if robot not in envs_lib.ROBOTS:
         raise ValueError(f"unknown robot {robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
-    config = _preset(robot, name)
-    valid = [f.name for f in dataclasses.fields(config)]
-    unknown = sorted(set(overrides) - set(valid))
-    if unknown:
-        raise ValueError(f"unknown config field(s) {unknown}; valid fields: {valid}")
-    config = dataclasses.replace(config, **overrides)
-    config.validate()
-    return config
+    return with_overrides(_preset(robot, name), overrides)
 
 
 def make_env(config: SkillPretrainConfig) -> envs_lib.PretrainEnv:
