@@ -22,10 +22,20 @@ if not os.environ.get("HSDJAX_TEST_FULL_OPT"):
     ).strip()
 
 
+# Modules whose groups compile the most, scheduled first so that the two workers end together
+# instead of one finishing a long group alone.
+HEAVY_FIRST = (
+    "test_downstream", "test_train_hsd3", "test_train_pretrain", "test_train_flat_sac",
+    "test_data_parallel", "test_tasks",
+)  # fmt: skip
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__.rsplit(".", 1)[-1], len(rank)))
 
 
 _CACHE_OPTIONS = (
