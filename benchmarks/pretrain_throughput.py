@@ -26,7 +26,7 @@ from hsdjax.train.pretrain import make_pretrain, preset  # noqa: E402
 def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
     config = preset(robot, name, warmup_samples=0, **overrides)
     trainer = make_pretrain(config)
-    state = trainer.init(jax.random.PRNGKey(0))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))  # one program, not op by op
     state = jax.device_put(state, trainer.shardings(state))  # committed, as the chunk's outputs
     chunk = jax.jit(trainer.chunk, static_argnums=1, donate_argnums=0)
     t0 = time.perf_counter()

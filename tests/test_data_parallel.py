@@ -25,7 +25,7 @@ SCRIPT = textwrap.dedent(
     out = {}
     for ndev in (1, 2):
         trainer = make_pretrain(config, devices=jax.devices()[:ndev])
-        ts = trainer.init(jax.random.PRNGKey(0))
+        ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))  # one program, not op by op
         ts = jax.device_put(ts, trainer.shardings(ts))
         ts, stats = jax.jit(trainer.chunk, static_argnums=1)(ts, 3)
         # A replicated output keeps one buffer per device: compare every device's copy.

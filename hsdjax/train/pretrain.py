@@ -610,7 +610,9 @@ def pretrain(
     trainer = make_pretrain(config)
     out = Path(out_dir) if out_dir is not None else None
     ckpt = Checkpointer(out / "checkpoints") if out is not None else None
-    state = trainer.init(jax.random.PRNGKey(config.seed))
+    # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
+    # operation separately, which takes longer than the whole program.
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(config.seed))
     if resume:
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
