@@ -317,6 +317,20 @@ def _goal_space_from_json(d: dict) -> gs.GoalSpace:
     )
 
 
+def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ()) -> list[str]:
+    """Top-level fields in which a checkpoint's config JSON and the current config differ,
+    compared as JSON (tuples are lists); `may_change` names fields that are not compared,
+    dotted for nested ones ("run.iterations")."""
+    saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current, default=str))
+    for path in may_change:
+        *parents, leaf = path.split(".")
+        for d in (saved, current):
+            for p in parents:
+                d = d.get(p, {})
+            d.pop(leaf, None)
+    return sorted(k for k in saved.keys() | current.keys() if saved.get(k) != current.get(k))
+
+
 def _write_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)

@@ -43,7 +43,7 @@ import numpy as np
 from hsdjax import goal_spaces as gs
 from hsdjax.train import flat_sac
 from hsdjax.train import hsd3 as hsd3_train
-from hsdjax.train.checkpoint import Checkpointer, Skill, load_skill
+from hsdjax.train.checkpoint import Checkpointer, Skill, config_changes, load_skill
 from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import check_ints
 
@@ -198,8 +198,10 @@ class MultiRun(CompiledCalls):
     def keys(self) -> jax.Array:
         return jnp.stack([jax.random.PRNGKey(r["seed"]) for r in self.config.runs()])
 
+    @functools.cached_property
     def axes(self) -> Any:
-        """vmap axes of the batched state (the trainer's `run_axes` if it has one, else 0)."""
+        """vmap axes of the batched state (the trainer's `run_axes` if it has one, else 0);
+        computed once (it traces the environments' reset)."""
         one = jax.eval_shape(
             self._init_one, jax.random.PRNGKey(0),
             jax.eval_shape(self.trainer.reset_envs, self.trainer.env_keys(jax.random.PRNGKey(0))),
@@ -214,16 +216,16 @@ class MultiRun(CompiledCalls):
             states = self.trainer.reset_envs(self.trainer.env_keys(key))
             return self._init_one(key, states, allowed)
 
-        return jax.vmap(one, out_axes=self.axes())(keys, allowed)
+        return jax.vmap(one, out_axes=self.axes)(keys, allowed)
 
     def chunk(self, state: Any, length: int) -> tuple[Any, dict]:
-        axes = self.axes()
+        axes = self.axes
         run = jax.vmap(lambda s: self.trainer.chunk(s, length), in_axes=(axes,),
                        out_axes=(axes, 0))  # fmt: skip
         return run(state)
 
     def evaluate(self, state: Any, eval_states: Any, key: jax.Array) -> dict:
-        run = jax.vmap(self.trainer.evaluate_from, in_axes=(self.axes(), None, None))
+        run = jax.vmap(self.trainer.evaluate_from, in_axes=(self.axes, None, None))
         return run(state, eval_states, key)
 
     def eval_states(self) -> Any:
@@ -232,7 +234,7 @@ class MultiRun(CompiledCalls):
     def run_state(self, state: Any, r: int) -> Any:
         """Run r's state alone (unbatched), e.g. for the single-run trainer's functions."""
         return jax.tree.map(
-            lambda axis, x: x if axis is None else x[r], self.axes(), state,
+            lambda axis, x: x if axis is None else x[r], self.axes, state,
             is_leaf=lambda x: x is None,
         )  # fmt: skip
 
@@ -350,12 +352,8 @@ def train(
     if resume:  # checked before anything compiles
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
-        saved = ckpt.saved_config()
-        current = json.loads(json.dumps(config_json))
         # Only the run's length may change; the rest must match what the checkpoint was.
-        saved["run"].pop("iterations", None)
-        current["run"].pop("iterations", None)
-        diff = sorted(k for k in saved.keys() | current.keys() if saved.get(k) != current.get(k))
+        diff = config_changes(ckpt.saved_config(), config_json, may_change=("run.iterations",))
         if diff:
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")

@@ -605,7 +605,7 @@ def pretrain(
 ) -> PretrainResult:
     """Runs pre-training; with `out_dir`, writes metrics, checkpoints and the exported skill."""
     from hsdjax.train import logging as run_logging
-    from hsdjax.train.checkpoint import Checkpointer, export_skill
+    from hsdjax.train.checkpoint import Checkpointer, config_changes, export_skill
 
     trainer = make_pretrain(config)
     out = Path(out_dir) if out_dir is not None else None
@@ -616,11 +616,9 @@ def pretrain(
     if resume:
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
-        # Only the run's length may change (extending a run); compare as JSON (tuples are lists).
-        saved, current = ckpt.saved_config(), json.loads(json.dumps(config.to_json()))
-        length_fields = ("iterations", "time_budget_min")
-        diff = sorted(k for k in saved.keys() | current.keys()
-                      if k not in length_fields and saved.get(k) != current.get(k))  # fmt: skip
+        # Only the run's length may change (extending a run).
+        diff = config_changes(ckpt.saved_config(), config.to_json(),
+                              may_change=("iterations", "time_budget_min"))  # fmt: skip
         if diff:
             raise ValueError(f"--resume with a different configuration (fields {diff})")
         state = ckpt.restore(state)
