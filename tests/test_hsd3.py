@@ -194,6 +194,63 @@ def test_critic_action_input_puts_goal_in_its_own_channel():
     np.testing.assert_array_equal(x, [[0, 0, 0.5, -0.25, 0, 0, 0, 1, 0, 3]])
 
 
+def _critic_by_numpy(params, obs, onehot, goal, time, channels):
+    """The D2RL twin critic in float64 numpy on the explicit concatenated input (spec 4)."""
+    if channels:
+        action = np.concatenate([(onehot[:, None] * goal[None, :]).ravel(), onehot, [time]])
+    else:
+        action = np.concatenate([goal, onehot, [time]])
+    x = np.concatenate([obs, action])
+    tower = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"]["twin"]["towers"])
+    out = []
+    for k in range(2):
+        layers = [tower["trunk"][f"dense_{i}"] for i in range(4)]
+        h = np.maximum(x @ layers[0]["kernel"][k] + layers[0]["bias"][k], 0)
+        for layer in layers[1:]:
+            h = np.maximum(np.concatenate([h, x]) @ layer["kernel"][k] + layer["bias"][k], 0)
+        out.append(h @ tower["out"]["kernel"][k][:, 0] + tower["out"]["bias"][k][0])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("channels", [True, False])
+def test_all_subsets_q_is_the_critic_on_every_goal_space(channels):
+    n_subsets, goal_dim, b = 4, 3, 3
+    critic = hsd3.SubsetGoalCritic(8, channels=channels)
+    ks = jax.random.split(jax.random.key(3), 5)
+    params = critic.init(
+        ks[0], jnp.zeros((1, OBS)), jnp.zeros((1, n_subsets)), jnp.zeros((1, goal_dim)),
+        jnp.zeros((1,)),
+    )  # fmt: skip
+    # Perturb every parameter (the output layer starts at 0) so each one shows in Q.
+    leaves, tree = jax.tree.flatten(params)
+    noise = jax.random.split(ks[1], len(leaves))
+    params = jax.tree.unflatten(
+        tree, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
+    )
+    obs = np.asarray(jax.random.normal(ks[2], (b, OBS)))
+    goals = np.asarray(jax.random.uniform(ks[3], (b, n_subsets, goal_dim), minval=-1, maxval=1))
+    time = np.asarray(jax.random.randint(ks[4], (b, n_subsets), 0, 5), np.float32)
+    q = np.asarray(hsd3.all_subsets_q(critic, params, obs, goals, time))
+    assert q.shape == (2, b, n_subsets)
+    eye = np.eye(n_subsets)
+    for i in range(b):
+        for f in range(n_subsets):
+            expected = _critic_by_numpy(params, obs[i], eye[f], goals[i, f], time[i, f], channels)
+            np.testing.assert_allclose(q[:, i, f], expected, rtol=1e-5, atol=1e-5)
+
+    # The actor loss differentiates Q w.r.t. the goals: same gradient as the module itself.
+    def direct(g):
+        onehots = jnp.broadcast_to(jnp.eye(n_subsets), (b, n_subsets, n_subsets))
+        return jnp.sum(critic.apply(params, obs[:, None], onehots, g, time) ** 2)
+
+    def factorized(g):
+        return jnp.sum(hsd3.all_subsets_q(critic, params, obs, g, time) ** 2)
+
+    np.testing.assert_allclose(
+        jax.grad(factorized)(goals), jax.grad(direct)(goals), rtol=1e-4, atol=1e-5
+    )
+
+
 # ------------------------------------------------------------------------------------------------
 # The agent
 

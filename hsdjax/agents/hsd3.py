@@ -310,6 +310,74 @@ class SubsetGoalCritic(nn.Module):
         return critic(obs, action)
 
 
+def _matmul(spec: str, x: Array, w: Array, matmul_dtype: Any) -> Array:
+    """``jnp.einsum(spec, x, w)`` in float32, or in ``matmul_dtype`` accumulating in float32."""
+    if matmul_dtype is None or jnp.dtype(matmul_dtype) == jnp.float32:
+        return jnp.einsum(spec, x, w)
+    return jnp.einsum(
+        spec, x.astype(matmul_dtype), w.astype(matmul_dtype), preferred_element_type=jnp.float32
+    )
+
+
+def all_subsets_q(
+    critic: SubsetGoalCritic, params: PyTree, obs: Array, goals: Array, time: Array
+) -> Array:
+    """Q_k(s, F, g^F, time) for every goal space F at once: (num_critics, B, N).
+
+    The same function as ``critic.apply(params, obs[:, None], eye(N), goals, time)`` (same
+    parameters), at about 40% of its arithmetic. Every layer of the D2RL trunk multiplies the
+    input concat[obs, action features] by its kernel; written as obs @ W_obs + action @ W_act,
+    the obs term is shared by the N rows of a state and computed once, and F's action features
+    (g^F in F's channel, one_hot(F), time) reduce to g^F @ W_chan[F] + W_onehot[F] + time W_time,
+    so nothing multiplies the N*n + N inputs that are 0. obs (B, d); goals (B, N, n), 0 outside
+    F; time (B, N).
+    """
+    tower = params["params"]["twin"]["towers"]
+    dense = [tower["trunk"][f"dense_{i}"] for i in range(critic.depth)]
+    num_subsets, goal_dim = goals.shape[-2:]
+    obs_size = obs.shape[-1]
+    dtype = critic.matmul_dtype
+    obs = obs.astype(jnp.float32)
+    goals = goals.astype(jnp.float32)
+    time = jnp.asarray(time, jnp.float32)
+
+    def input_term(kernel: Array) -> Array:
+        """[obs, action features of every F] @ kernel for kernel (K, d + d_act, H): (K, B, N, H)."""
+        w_obs, w_act = kernel[:, :obs_size], kernel[:, obs_size:]
+        goal_rows = num_subsets * goal_dim if critic.channels else goal_dim
+        w_goal, w_onehot, w_time = (
+            w_act[:, :goal_rows],
+            w_act[:, goal_rows : goal_rows + num_subsets],
+            w_act[:, goal_rows + num_subsets],
+        )
+        if critic.channels:  # g^F meets only channel F's rows
+            w_goal = w_goal.reshape(w_goal.shape[0], num_subsets, goal_dim, -1)
+            # A sum of n broadcast products, not a dot: XLA fuses it with the adds below, where
+            # a dot batched over F would be N tiny matmuls plus transposes of (K, B, N, H).
+            goal_term = jnp.sum(goals[None, :, :, :, None] * w_goal[:, None], axis=-2)
+        else:
+            goal_term = _matmul("bfj,kjh->kbfh", goals, w_goal, dtype)
+        obs_term = _matmul("bd,kdh->kbh", obs, w_obs, dtype)[:, :, None, :]
+        time_term = time[None, :, :, None] * w_time[:, None, None, :]
+        return obs_term + goal_term + w_onehot[:, None, :, :] + time_term
+
+    def bias(layer: dict) -> Array:
+        return layer["bias"][:, None, None, :]
+
+    h = nn.relu(input_term(dense[0]["kernel"]) + bias(dense[0]))
+    hidden = h.shape[-1]
+    for layer in dense[1:]:
+        kernel = layer["kernel"]  # rows: [h, obs, action features], as SkipMLP concatenates
+        h = nn.relu(
+            _matmul("kbfh,khg->kbfg", h, kernel[:, :hidden], dtype)
+            + input_term(kernel[:, hidden:])
+            + bias(layer)
+        )
+    out = tower["out"]
+    q = _matmul("kbfh,kho->kbfo", h, out["kernel"], dtype)[..., 0]
+    return q + out["bias"][:, 0, None, None]
+
+
 # ------------------------------------------------------------------------------------------------
 # Pure pieces: distributions and the loss math on plain arrays
 
@@ -591,13 +659,8 @@ class HSD3:
         logits = self.task_logits(policy_params, obs, state.allowed, state.uniform)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         goals, log_prob_c = sample_subgoals(key, mean, log_std, self.masks)
-        onehots = jnp.eye(self.num_subsets, dtype=jnp.float32)
-        q = self.critic.apply(
-            critic_params,
-            obs[..., None, :],
-            jnp.broadcast_to(onehots, (*obs.shape[:-1], *onehots.shape)),
-            goals,
-            jnp.zeros(goals.shape[:-1], jnp.float32),
+        q = all_subsets_q(
+            self.critic, critic_params, obs, goals, jnp.zeros(goals.shape[:-1], jnp.float32)
         )
         return logits, goals, log_prob_c, q
 
@@ -782,7 +845,9 @@ def make_hsd3(
             n_subsets, goal_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
         ),
         critic=SubsetGoalCritic(
-            config.hidden, config.depth, config.matmul_dtype,
+            config.hidden,
+            config.depth,
+            config.matmul_dtype,
             channels=config.critic_input == "channels",
         ),  # fmt: skip
         policy_optimizer=policy_optimizer,
