@@ -8,6 +8,12 @@ import dataclasses
 DTYPES = ("float32", "bfloat16")
 
 
+def check_choice(kind: str, value, valid) -> None:
+    """ValueError "unknown {kind} 'value'; valid {kind}s: [...]" unless `value` is in `valid`."""
+    if value not in valid:
+        raise ValueError(f"unknown {kind} {value!r}; valid {kind}s: {list(valid)}")
+
+
 def check_ints(config, names, minimum: int) -> None:
     """Each field in `names` is an int (not a bool) >= `minimum` (0 or 1)."""
     what = "a positive int" if minimum == 1 else "a non-negative int"

@@ -64,7 +64,7 @@ from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
 from hsdjax.train.checkpoint import Skill
 from hsdjax.train.compiled import FAST_COMPILE
-from hsdjax.train.config_checks import check_dtypes, check_ints, with_overrides
+from hsdjax.train.config_checks import check_choice, check_dtypes, check_ints, with_overrides
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
 
 Array = jax.Array
@@ -157,14 +157,9 @@ class HSD3TrainConfig:
         )  # fmt: skip
 
     def validate(self) -> None:
-        if self.robot not in envs_lib.ROBOTS:
-            raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; valid methods: {list(METHODS)}")
-        if self.task not in envs_lib.BENCHMARK_TASKS:
-            raise ValueError(
-                f"unknown task {self.task!r}; valid tasks: {list(envs_lib.BENCHMARK_TASKS)}"
-            )
+        check_choice("robot", self.robot, envs_lib.ROBOTS)
+        check_choice("method", self.method, METHODS)
+        check_choice("task", self.task, envs_lib.BENCHMARK_TASKS)
         positive = [
             "num_envs", "steps_per_iter", "updates_per_iter", "batch_size", "iterations",
             "buffer_size", "hidden", "depth", "chunk_iterations", "eval_episodes",

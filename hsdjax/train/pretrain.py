@@ -33,7 +33,7 @@ from hsdjax import goal_spaces as gs
 from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
-from hsdjax.train.config_checks import check_dtypes, check_ints, with_overrides
+from hsdjax.train.config_checks import check_choice, check_dtypes, check_ints, with_overrides
 from hsdjax.train.single_run import EVAL_SEED  # the same evaluation seeds as every method
 
 Array = jax.Array
@@ -94,8 +94,7 @@ class SkillPretrainConfig:
         return self.samples_per_iter * self.iterations
 
     def validate(self) -> None:
-        if self.robot not in envs_lib.ROBOTS:
-            raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+        check_choice("robot", self.robot, envs_lib.ROBOTS)
         positive = [
             "num_envs", "steps_per_iter", "updates_per_iter", "batch_size", "iterations",
             "buffer_size", "hidden", "refresh_period", "chunk_iterations",
@@ -199,8 +198,7 @@ PRESET_NAMES = ("paper", "paper_parallel", "fast", "smoke")
 
 def preset(robot: str, name: str, **overrides) -> SkillPretrainConfig:
     """A named preset for `robot`, with field overrides; validated."""
-    if robot not in envs_lib.ROBOTS:
-        raise ValueError(f"unknown robot {robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+    check_choice("robot", robot, envs_lib.ROBOTS)
     return with_overrides(_preset(robot, name), overrides)
 
 
