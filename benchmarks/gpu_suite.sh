@@ -15,6 +15,8 @@ run benchmarks/env_throughput.py --robots humanoid --envs $sizes --name env_thro
 run benchmarks/task_throughput.py --envs 4096 --jobs 16 --name task_throughput_gpu  # one barrier round
 run benchmarks/pretrain_throughput.py --runs walker:paper_parallel walker:fast \
   walker:paper_parallel:bfloat16 humanoid:paper_parallel --name pretrain_throughput_gpu
+run benchmarks/hsd3_update.py --name hsd3_update_gpu
+run benchmarks/highlevel_throughput.py --seeds 1 3 9 --name highlevel_throughput_walker_gpu
 run benchmarks/physics_settings.py --no-fidelity --robots walker --name physics_speed_walker_gpu
 [ "$quick" = quick ] || run benchmarks/physics_settings.py --no-fidelity --robots humanoid \
   --variants 0 2 3 6 --name physics_speed_humanoid_gpu
