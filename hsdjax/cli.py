@@ -110,7 +110,8 @@ def cmd_train(args, field_names) -> int:
     try:
         config = downstream.make_config(
             args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=args.seeds,
-            goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every, **overrides,
+            goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every,
+            time_budget_min=args.time_budget_min, **overrides,
         )  # fmt: skip
     except ValueError as e:
         raise SystemExit(f"hsdjax train: {e}") from None
@@ -147,6 +148,8 @@ def cmd_pipeline(args) -> int:
         overrides["methods"] = tuple(args.methods.split(","))
     if args.seeds is not None:
         overrides["seeds"] = args.seeds
+    if args.train_time_budget_min is not None:
+        overrides["train_time_budget_min"] = args.train_time_budget_min
     try:
         config = pipeline.preset(args.preset, robot=args.robot, **overrides)
     except ValueError as e:
@@ -268,6 +271,9 @@ def main(argv=None) -> int:
     p_train.add_argument("--resume", action="store_true")
     p_train.add_argument("--checkpoint-every", type=int, default=0,
                          help="iterations between checkpoints (0: only at the end)")  # fmt: skip
+    p_train.add_argument("--time-budget-min", type=float, default=0.0,
+                         help="stop (evaluated, checkpointed) after this many wall-clock minutes, "
+                         "compilation included; --resume continues (0: no limit)")  # fmt: skip
     p_train.add_argument("--env", action="append", metavar="NAME=VALUE",
                          help="environment override, e.g. episode_length=500 (repeatable)")
     train_fields = _config_options(p_train, HSD3TrainConfig, FlatSACConfig)
@@ -286,6 +292,8 @@ def main(argv=None) -> int:
     p_pipe.add_argument("--tasks", default=None, help="comma-separated (default: the preset's)")
     p_pipe.add_argument("--methods", default=None, help="comma-separated (default: the preset's)")
     p_pipe.add_argument("--seeds", type=int, default=None)
+    p_pipe.add_argument("--train-time-budget-min", type=float, default=None,
+                        help="wall-clock minutes per task and method (default: the preset's)")
 
     p_plot = sub.add_parser("plot", help="draw a run's learning curves to PNG")
     p_plot.add_argument("run", help="run directory with metrics.jsonl")

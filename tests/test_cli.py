@@ -27,6 +27,8 @@ def test_train_errors_name_the_bad_value(tmp_path):
     assert "subgoal_lr" in message  # an HSD-3 field: unknown for flat SAC
     message = _exit_message(["train", "--method", "sac", "--goal-spaces", "x", "--out", "x"])
     assert "no goal spaces" in message
+    message = _exit_message(["train", "--method", "sac", "--time-budget-min", "-1", "--out", "x"])
+    assert "time_budget_min=-1.0" in message
 
 
 def test_train_finds_the_skill_inside_a_pretraining_run(tmp_path):
@@ -55,3 +57,15 @@ def test_pipeline_presets_and_errors():
     with pytest.raises(ValueError, match=r"unknown task\(s\) \['ladder'\]"):
         pipeline.preset("tiny", tasks=("ladder",))
     assert "unknown method(s) ['ppo']" in _exit_message(["pipeline", "--methods", "hsd3,ppo"])
+    gpu = pipeline.preset("gpu", train_time_budget_min=2.5)
+    assert gpu.train_config("stairs", "sac", None).time_budget_min == 2.5
+    assert pipeline.preset("gpu").train_config("hurdles", "hsd3", "s").time_budget_min == 10.0
+
+
+def test_pipeline_continues_runs_stopped_by_their_time_budget(tmp_path):
+    assert not pipeline._finished(tmp_path)  # nothing there yet
+    final = tmp_path / "final_evaluation.json"
+    final.write_text(json.dumps({"stopped_by_time_budget": True}))
+    assert not pipeline._finished(tmp_path)
+    final.write_text(json.dumps({"stopped_by_time_budget": False}))
+    assert pipeline._finished(tmp_path)

@@ -193,6 +193,27 @@ def test_resume_matches_uninterrupted_run(sd_star, tmp_path):
         downstream.train(other, out_dir=killed, multirun=result.multirun)
 
 
+def test_time_budget_stops_at_a_chunk_and_resume_finishes_the_run(sd_star, tmp_path):
+    result, _ = sd_star
+    out = tmp_path / "budget"
+    config = dataclasses.replace(result.config, time_budget_min=1e-9)  # out of time at once
+    first = downstream.train(config, out_dir=out, progress=False, multirun=result.multirun)
+    chunk = config.run.chunk_iterations
+    assert chunk < config.run.iterations
+    np.testing.assert_array_equal(np.asarray(first.state.iteration), [chunk, chunk])
+    final = json.loads((out / "final_evaluation.json").read_text())
+    assert final["stopped_by_time_budget"] and final["iteration"] == chunk
+    assert Checkpointer(out / "checkpoints").latest_step() == chunk
+    # Resumed without a budget, it ends where the uninterrupted run ended.
+    rest = downstream.train(result.config, out_dir=out, resume=True, progress=False,
+                            multirun=result.multirun)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(rest.state.iteration), [6, 6])
+    for a, b in zip(jax.tree.leaves(result.state.agent), jax.tree.leaves(rest.state.agent),
+                    strict=True):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert not json.loads((out / "final_evaluation.json").read_text())["stopped_by_time_budget"]
+
+
 def test_non_finite_parameters_are_not_checkpointed(sd_star, tmp_path, monkeypatch):
     result, _ = sd_star
     chunk_call = downstream.MultiRun.chunk_call

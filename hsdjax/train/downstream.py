@@ -22,7 +22,8 @@ Outputs in `out_dir`:
     evaluations.jsonl   per evaluation, per run: mean and per-episode return and score
                         (appendix E: 50 deterministic episodes on the same fixed seeds every time)
     checkpoints/        orbax checkpoints of the whole state (`--resume` continues from the last)
-    final_evaluation.json
+    final_evaluation.json   the last evaluation; `stopped_by_time_budget` if `time_budget_min` ended
+                        the run before `run.iterations` (`--resume` continues it)
 Non-finite parameters are never checkpointed: the run stops with an error instead.
 """
 
@@ -45,7 +46,7 @@ from hsdjax.train import flat_sac
 from hsdjax.train import hsd3 as hsd3_train
 from hsdjax.train.checkpoint import Checkpointer, Skill, config_changes, load_skill
 from hsdjax.train.compiled import CompiledCalls
-from hsdjax.train.config_checks import check_ints
+from hsdjax.train.config_checks import check_choice, check_ints
 
 METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
 SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
@@ -66,6 +67,9 @@ class DownstreamConfig:
     goal_spaces: tuple[str, ...] = ()
     skill: str | None = None  # the exported skill's directory (skill methods only)
     checkpoint_every: int = 0  # iterations between checkpoints (0: only at the end)
+    # Wall-clock minutes after which training stops at the end of a chunk, evaluated and
+    # checkpointed as if it had reached `run.iterations` (0: no limit). Compilation counts.
+    time_budget_min: float = 0.0
 
     @property
     def robot(self) -> str:
@@ -76,10 +80,14 @@ class DownstreamConfig:
         return self.run.task
 
     def validate(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; valid methods: {list(METHODS)}")
+        check_choice("method", self.method, METHODS)
         check_ints(self, ("seeds",), 1)
         check_ints(self, ("checkpoint_every",), 0)
+        budget = self.time_budget_min
+        if isinstance(budget, bool) or not (
+            isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
+        ):
+            raise ValueError(f"time_budget_min={budget!r} must be a number >= 0 (0: no limit)")
         want = flat_sac.FlatSACConfig if self.method == "sac" else hsd3_train.HSD3TrainConfig
         if not isinstance(self.run, want):
             raise ValueError(f"method {self.method!r} needs a {want.__name__}")
@@ -133,7 +141,8 @@ class DownstreamConfig:
         return {
             "robot": self.robot, "task": self.task, "method": self.method,
             "seeds": self.seeds, "goal_spaces": list(self.goal_spaces), "skill": self.skill,
-            "checkpoint_every": self.checkpoint_every, "runs": self.runs(),
+            "checkpoint_every": self.checkpoint_every, "time_budget_min": self.time_budget_min,
+            "runs": self.runs(),
             "run": self.run.to_json(),
         }  # fmt: skip
 
@@ -147,11 +156,11 @@ def make_config(
     goal_spaces: tuple[str, ...] | list[str] = (),
     skill: str | Path | None = None,
     checkpoint_every: int = 0,
+    time_budget_min: float = 0.0,
     **overrides: Any,
 ) -> DownstreamConfig:
     """The method's named preset with per-run field overrides; validated."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; valid methods: {list(METHODS)}")
+    check_choice("method", method, METHODS)
     if method == "sac":
         run = flat_sac.preset(preset, robot, task, **overrides)
     else:
@@ -160,6 +169,7 @@ def make_config(
     config = DownstreamConfig(
         method=method, run=run, seeds=seeds, goal_spaces=tuple(goal_spaces),
         skill=None if skill is None else str(skill), checkpoint_every=checkpoint_every,
+        time_budget_min=time_budget_min,
     )  # fmt: skip
     config.validate()
     return config
@@ -342,7 +352,11 @@ def train(
     """
     from hsdjax.train import logging as run_logging
 
-    if multirun is not None and multirun.config != config:
+    # The driver's own fields do not enter the compiled programs.
+    driver = dict(checkpoint_every=0, time_budget_min=0.0)
+    if multirun is not None and (
+        dataclasses.replace(multirun.config, **driver) != dataclasses.replace(config, **driver)
+    ):
         raise ValueError("multirun was built for another configuration")
     mr = multirun or make_multirun(config, skill, compiler_options)
     run_cfg = config.run
@@ -353,7 +367,8 @@ def train(
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
         # Only the run's length may change; the rest must match what the checkpoint was.
-        diff = config_changes(ckpt.saved_config(), config_json, may_change=("run.iterations",))
+        diff = config_changes(ckpt.saved_config(), config_json,
+                              may_change=("run.iterations", "time_budget_min"))  # fmt: skip
         if diff:
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
@@ -365,10 +380,12 @@ def train(
     evaluations: list[dict] = []
     last_eval = None
     t_start = time.perf_counter()
+    budget_s = config.time_budget_min * 60.0
     it = int(np.asarray(state.iteration).reshape(-1)[0])
     start_iter = it
+    stop = False
     try:
-        while it < run_cfg.iterations:
+        while it < run_cfg.iterations and not stop:
             length = min(run_cfg.chunk_iterations, run_cfg.iterations - it)
             t0 = time.perf_counter()
             state, stats = mr.chunk_call(state, length)
@@ -385,9 +402,10 @@ def train(
             bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
             if bad:
                 record["nonfinite_metrics"] = ",".join(bad)
-            due_eval = (run_cfg.eval_every and it % run_cfg.eval_every < length) or (
-                it >= run_cfg.iterations
-            )
+            # Out of time: this chunk is the last, evaluated and checkpointed like the end.
+            stop = bool(budget_s) and time.perf_counter() - t_start >= budget_s
+            last = stop or it >= run_cfg.iterations
+            due_eval = (run_cfg.eval_every and it % run_cfg.eval_every < length) or last
             if due_eval:
                 key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
                 last_eval = mr.eval_call(state, key)
@@ -406,7 +424,7 @@ def train(
                 print(f"iter {it}/{run_cfg.iterations} samples {samples} x {mr.num_runs} runs "
                       f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
             due_ckpt = config.checkpoint_every and it % config.checkpoint_every < length
-            if ckpt is not None and (due_ckpt or it >= run_cfg.iterations):
+            if ckpt is not None and (due_ckpt or last):
                 if not _finite(state.agent):
                     raise FloatingPointError(
                         f"non-finite parameters at iteration {it}: not checkpointed "
@@ -420,7 +438,8 @@ def train(
             logger.close()
     wall = time.perf_counter() - t_start
     if out is not None and last_eval is not None:
-        final = {**config_json, **evaluations[-1], "eval_seed": EVAL_SEED, "wall_clock_s": wall}
+        final = {**config_json, **evaluations[-1], "eval_seed": EVAL_SEED, "wall_clock_s": wall,
+                 "stopped_by_time_budget": it < run_cfg.iterations}  # fmt: skip
         (out / "final_evaluation.json").write_text(json.dumps(final, indent=1))
     return DownstreamResult(config, state, last_eval, evaluations, out, wall, mr)
 

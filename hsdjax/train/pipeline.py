@@ -6,11 +6,12 @@ report (`hsdjax pipeline`).
     out/report/            curves.png, table.md, summary.json (`hsdjax.train.report`)
 
 Presets (`PIPELINE_PRESETS`): "tiny" (the default: a 2-core CPU in about ten minutes, every stage
-real and nothing learned), "gpu" (one GPU: the `fast` skill preset, HSD-3 and SAC with the
-`parallel` preset on Hurdles, Stairs and PoleBalance, 3 seeds) and "paper" (Table 3 skills, all
-five methods on all seven tasks, Table 5 / appendix E settings, 3 seeds). A stage whose outputs
-exist is skipped (its final_evaluation.json / skill.json) and one with a checkpoint resumes, so a
-stopped pipeline continues where it was.
+real and nothing learned), "gpu" (one GPU, about 65 minutes: the `fast` skill preset for 5
+minutes, then HSD-3 and SAC with the `parallel` preset on Hurdles, Stairs and PoleBalance, 3
+seeds, 10 minutes each) and "paper" (Table 3 skills, all five methods on all seven tasks, Table 5
+/ appendix E settings, 3 seeds). A stage whose outputs exist is skipped (its skill.json /
+final_evaluation.json, unless that run was stopped by `train_time_budget_min`) and one with a
+checkpoint resumes, so a stopped pipeline continues where it was.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 
 from hsdjax import envs as envs_lib
 from hsdjax.train import downstream
+from hsdjax.train.config_checks import check_choice
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
 from hsdjax.train.pretrain import preset as pretrain_preset
 from hsdjax.train.report import report
@@ -38,10 +40,11 @@ class PipelineConfig:
     methods: tuple[str, ...] = ("hsd3", "sac")
     seeds: int = 2
     checkpoint_every: int = 0  # high-level iterations between checkpoints (0: only at the end)
+    # Wall-clock minutes per task and method (`DownstreamConfig.time_budget_min`; 0: no limit).
+    train_time_budget_min: float = 0.0
 
     def validate(self) -> None:
-        if self.robot not in envs_lib.ROBOTS:
-            raise ValueError(f"unknown robot {self.robot!r}; valid robots: {list(envs_lib.ROBOTS)}")
+        check_choice("robot", self.robot, envs_lib.ROBOTS)
         bad = [t for t in self.tasks if t not in envs_lib.BENCHMARK_TASKS]
         if bad or not self.tasks:
             raise ValueError(
@@ -70,7 +73,7 @@ class PipelineConfig:
         return downstream.make_config(
             method, robot=self.robot, task=task, preset=self.train_preset, seeds=self.seeds,
             skill=None if method == "sac" else skill, checkpoint_every=self.checkpoint_every,
-            **overrides,
+            time_budget_min=self.train_time_budget_min, **overrides,
         )  # fmt: skip
 
 
@@ -91,6 +94,7 @@ PIPELINE_PRESETS = {
         robot=robot, preset="gpu", pretrain_preset="fast",
         pretrain_overrides=(("time_budget_min", 5.0),), train_preset="parallel",
         tasks=("hurdles", "stairs", "pole_balance"), methods=("hsd3", "sac"), seeds=3,
+        train_time_budget_min=10.0,
     ),  # fmt: skip
     "paper": lambda robot: PipelineConfig(
         robot=robot, preset="paper", pretrain_preset="paper", train_preset="paper",
@@ -101,8 +105,7 @@ PIPELINE_PRESETS = {
 
 
 def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
-    if name not in PIPELINE_PRESETS:
-        raise ValueError(f"unknown pipeline preset {name!r}; valid: {list(PIPELINE_PRESETS)}")
+    check_choice("pipeline preset", name, PIPELINE_PRESETS)
     config = dataclasses.replace(PIPELINE_PRESETS[name](robot), **overrides)
     config.validate()
     return config
@@ -111,6 +114,12 @@ def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
 def _has_checkpoint(run_dir: Path) -> bool:
     ckpt = run_dir / "checkpoints"
     return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
+
+
+def _finished(run_dir: Path) -> bool:
+    """A final evaluation exists and the run was not cut short by its time budget."""
+    final = run_dir / "final_evaluation.json"
+    return final.exists() and not json.loads(final.read_text()).get("stopped_by_time_budget")
 
 
 def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = True) -> dict:
@@ -129,7 +138,7 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
         for method in config.methods:
             run_dir = out / f"{task}-{method}"
             runs.append(run_dir)
-            if (run_dir / "final_evaluation.json").exists():
+            if _finished(run_dir):
                 continue
             print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})",
                   flush=True)  # fmt: skip
