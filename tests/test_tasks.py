@@ -380,6 +380,16 @@ def geometry_of_pool(env, final, row):
     return pos, np.asarray(model.geom_size)[env.pool_ids]
 
 
+def test_one_slot_pool_holds_the_nearest_obstacle():
+    from hsdjax.envs.tasks.base import TaskEnv, count_behind
+
+    xs = jnp.array([4.0, 8.0, 13.0])
+    # Before the first, between (switching midway: 6 and 10.5), past the last.
+    for x, expected in [(-3.0, 0), (5.9, 0), (6.1, 1), (10.4, 1), (10.6, 2), (40.0, 2)]:
+        got = TaskEnv.nearest(xs, count_behind(xs, jnp.float32(x)), jnp.float32(x))
+        assert int(got) == expected, (x, int(got))
+
+
 @pytest.mark.parametrize("robot,task", pairs(OBSTACLE_TASKS))
 def test_observation_matches_course_and_simulation(robot, task):
     s, (_, final, traj) = scripted(robot, task)

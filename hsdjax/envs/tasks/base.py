@@ -7,7 +7,11 @@ pool of obstacle geoms exists in the model. Before each control step the pool is
 obstacles near the torso by writing `geom_pos` / `geom_size` of a per-environment copy of the
 model fields (under `vmap` the copy is batched: a few floats per environment), so the cost of a
 step does not depend on the length of the course. Obstacle i always occupies pool slot
-i mod K, so a geom the robot touches never jumps while it is within reach.
+i mod K, so a geom the robot touches never jumps while it is within reach. Hurdles and Limbo,
+whose obstacles are at least 2.5 m apart, have one slot: the obstacle nearest to the torso, which
+switches midway between two (>= 1.25 m from both, 1.5 m at the default spacing), where no robot
+geom low enough for a hurdle or high enough for a bar reaches; every pool geom costs one contact
+pair per robot geom in every step, touched or not.
 
 Why model fields rather than mocap bodies: obstacles change size as well as position (Gaps'
 platforms, Stairs' steps), which mocap cannot express, and MJX reads `geom_size` at run time
@@ -177,6 +181,17 @@ class TaskEnv(RobotEnv):
         if size is not None:
             updates["geom_size"] = model.geom_size.at[ids].set(size)
         return model.replace(**updates)
+
+    @staticmethod
+    def nearest(positions: jax.Array, n_behind_x: jax.Array, x: jax.Array) -> jax.Array:
+        """Index of the obstacle nearest to x among the sorted `positions` (of which `n_behind_x`
+        lie behind x): a one-slot pool holds it and switches midway between two obstacles."""
+        last = positions.shape[0] - 1
+        ahead = jnp.minimum(n_behind_x, last)
+        behind = jnp.maximum(n_behind_x - 1, 0)
+        closer_behind = x - positions[behind] < positions[ahead] - x
+        use_behind = (n_behind_x > 0) & ((n_behind_x > last) | closer_behind)
+        return jnp.where(use_behind, behind, ahead)
 
     @staticmethod
     def window(n_behind_x: jax.Array, count: int, behind: int, total: int):

@@ -28,7 +28,7 @@ from hsdjax.envs.tasks.base import (
 
 HURDLE_HALF_THICKNESS = 0.05
 FIRST_OFFSET = 1.0  # x_0 = 1 + U(spacing)
-POOL = 2  # the previous and the next hurdle; spacing >= 3 m puts every other one out of reach
+POOL = 1  # the hurdle nearest to the torso (`TaskEnv.nearest`): spacing >= 2.5 m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,9 +83,9 @@ class Hurdles(ObstacleLine):
         return HurdleCourse(x, uniform(k_h, c.num_obstacles, c.half_height))
 
     def arrange(self, model, course, x):
-        idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
-        pos, size = hurdle_geom(course.x[idx], course.half_height[idx])
-        return self.place(model, self.pool_ids, parked(pos, valid), size)
+        i = self.nearest(course.x, self.passed(course, x), x)[None]
+        pos, size = hurdle_geom(course.x[i], course.half_height[i])
+        return self.place(model, self.pool_ids, pos, size)
 
     def extra(self, data, course, progress):
         x, j, last, i = self.next_obstacle(data, course)

@@ -24,7 +24,7 @@ from hsdjax.envs.tasks.base import (
     sample_line,
     uniform,
 )  # fmt: skip
-from hsdjax.envs.tasks.hurdles import FIRST_OFFSET, POOL, parked
+from hsdjax.envs.tasks.hurdles import FIRST_OFFSET, POOL
 
 BAR_RADIUS = 0.1
 BAR_HEIGHT = {"walker": (1.2, 1.5), "humanoid": (0.9, 1.2)}  # lower edge, appendix A
@@ -78,9 +78,8 @@ class Limbo(ObstacleLine):
         return BarCourse(x, uniform(k_h, c.num_obstacles, c.bar_height))
 
     def arrange(self, model, course, x):
-        idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
-        pos = bar_geom(course.x[idx], course.height[idx])
-        return self.place(model, self.pool_ids, parked(pos, valid))
+        i = self.nearest(course.x, self.passed(course, x), x)[None]
+        return self.place(model, self.pool_ids, bar_geom(course.x[i], course.height[i]))
 
     def extra(self, data, course, progress):
         x, j, last, i = self.next_obstacle(data, course)
