@@ -22,11 +22,12 @@ if not os.environ.get("HSDJAX_TEST_FULL_OPT"):
     ).strip()
 
 
-# Modules whose groups compile the most, scheduled first so that the two workers end together
-# instead of one finishing a long group alone.
+# Modules in the order their groups start, longest group first (about 150, 120, 105, 90, 85, 40,
+# 35 CPU-seconds; test_tasks is 14 groups of 30-50 s), so that the two workers end together
+# instead of one finishing a long group alone; the short modules come last and fill in.
 HEAVY_FIRST = (
-    "test_downstream", "test_train_hsd3", "test_train_pretrain", "test_train_flat_sac",
-    "test_data_parallel", "test_tasks",
+    "test_downstream", "test_train_hsd3", "test_train_pretrain", "test_pretrain_env",
+    "test_data_parallel", "test_train_flat_sac", "test_hsd3", "test_robots", "test_tasks",
 )  # fmt: skip
 
 
