@@ -4,6 +4,7 @@ value is named with what it must be, before anything compiles."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 DTYPES = ("float32", "bfloat16")
 
@@ -21,6 +22,15 @@ def check_ints(config, names, minimum: int) -> None:
         value = getattr(config, name)
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
             raise ValueError(f"{name}={value!r} must be {what}")
+
+
+def check_time_budget(config) -> None:
+    """`config.time_budget_min` is a finite number of minutes >= 0 (0: no limit), not a bool."""
+    budget = config.time_budget_min
+    if isinstance(budget, bool) or not (
+        isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
+    ):
+        raise ValueError(f"time_budget_min={budget!r} must be a number >= 0 (0: no limit)")
 
 
 def check_dtypes(config, names=("storage_dtype", "matmul_dtype")) -> None:

@@ -46,7 +46,7 @@ from hsdjax.train import flat_sac
 from hsdjax.train import hsd3 as hsd3_train
 from hsdjax.train.checkpoint import Checkpointer, Skill, config_changes, load_skill
 from hsdjax.train.compiled import CompiledCalls
-from hsdjax.train.config_checks import check_choice, check_ints
+from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
 
 METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
 SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
@@ -83,11 +83,7 @@ class DownstreamConfig:
         check_choice("method", self.method, METHODS)
         check_ints(self, ("seeds",), 1)
         check_ints(self, ("checkpoint_every",), 0)
-        budget = self.time_budget_min
-        if isinstance(budget, bool) or not (
-            isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
-        ):
-            raise ValueError(f"time_budget_min={budget!r} must be a number >= 0 (0: no limit)")
+        check_time_budget(self)
         want = flat_sac.FlatSACConfig if self.method == "sac" else hsd3_train.HSD3TrainConfig
         if not isinstance(self.run, want):
             raise ValueError(f"method {self.method!r} needs a {want.__name__}")

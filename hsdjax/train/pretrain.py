@@ -33,14 +33,19 @@ from hsdjax import goal_spaces as gs
 from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
-from hsdjax.train.config_checks import check_choice, check_dtypes, check_ints, with_overrides
+from hsdjax.train.config_checks import (
+    check_choice,
+    check_dtypes,
+    check_ints,
+    check_time_budget,
+    with_overrides,
+)
 from hsdjax.train.single_run import EVAL_SEED  # the same evaluation seeds as every method
 
 Array = jax.Array
 
 # The mesh axis that environments, replay and mini-batches are split over (data parallelism).
 DATA_AXIS = "data"
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,9 +125,7 @@ class SkillPretrainConfig:
             raise ValueError(f"discount={self.discount!r} must be in (0, 1] or None")
         if self.tau > 1:
             raise ValueError(f"tau={self.tau!r} must be in (0, 1]")
-        budget = self.time_budget_min
-        if not (isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0):
-            raise ValueError(f"time_budget_min={budget!r} must be a number >= 0 (0: no limit)")
+        check_time_budget(self)
         # Builds the environment config, which checks the overrides' names and values.
         make_env(self)
 
