@@ -179,10 +179,8 @@ class HSD3TrainConfig:
                 f"buffer_size={self.buffer_size}"
             )
         check_dtypes(self)
-        if self.critic_input not in hsd3_lib.CRITIC_INPUTS:
-            raise ValueError(f"critic_input={self.critic_input!r}; valid: "
-                             f"{list(hsd3_lib.CRITIC_INPUTS)}")  # fmt: skip
-        self.agent_config()  # HSD3Config checks the learning rates, temperatures, discount, tau
+        # HSD3Config checks critic_input, the learning rates, temperatures, discount and tau.
+        self.agent_config()
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
