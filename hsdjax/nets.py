@@ -46,6 +46,16 @@ def check_matmul_dtype(matmul_dtype: Any) -> None:
         )
 
 
+def matmul(spec: str, x: Array, w: Array, matmul_dtype: Any = None) -> Array:
+    """``jnp.einsum(spec, x, w)`` in float32, or with both operands in ``matmul_dtype`` (e.g.
+    bfloat16) accumulating in float32."""
+    if matmul_dtype is None or jnp.dtype(matmul_dtype) == jnp.float32:
+        return jnp.einsum(spec, x, w)
+    return jnp.einsum(
+        spec, x.astype(matmul_dtype), w.astype(matmul_dtype), preferred_element_type=jnp.float32
+    )
+
+
 def uniform_init(bound: float) -> Initializer:
     """U(-bound, bound) initializer (flax signature: key, shape, dtype)."""
 
@@ -76,17 +86,7 @@ class Dense(nn.Module):
             "kernel", self.kernel_init or default, (fan_in, self.features), jnp.float32
         )
         bias = self.param("bias", self.bias_init or default, (self.features,), jnp.float32)
-        x = x.astype(jnp.float32)
-        if self.matmul_dtype is None or jnp.dtype(self.matmul_dtype) == jnp.float32:
-            y = jnp.dot(x, kernel)
-        else:
-            y = jax.lax.dot_general(
-                x.astype(self.matmul_dtype),
-                kernel.astype(self.matmul_dtype),
-                (((x.ndim - 1,), (0,)), ((), ())),
-                preferred_element_type=jnp.float32,
-            )
-        return y + bias
+        return matmul("...i,io->...o", x.astype(jnp.float32), kernel, self.matmul_dtype) + bias
 
 
 class SkipMLP(nn.Module):

@@ -87,6 +87,7 @@ from hsdjax.nets import (
     TwinQ,
     check_matmul_dtype,
     deterministic_action,
+    matmul,
     sample_tanh_gaussian,
 )
 
@@ -310,15 +311,6 @@ class SubsetGoalCritic(nn.Module):
         return critic(obs, action)
 
 
-def _matmul(spec: str, x: Array, w: Array, matmul_dtype: Any) -> Array:
-    """``jnp.einsum(spec, x, w)`` in float32, or in ``matmul_dtype`` accumulating in float32."""
-    if matmul_dtype is None or jnp.dtype(matmul_dtype) == jnp.float32:
-        return jnp.einsum(spec, x, w)
-    return jnp.einsum(
-        spec, x.astype(matmul_dtype), w.astype(matmul_dtype), preferred_element_type=jnp.float32
-    )
-
-
 def all_subsets_q(
     critic: SubsetGoalCritic, params: PyTree, obs: Array, goals: Array, time: Array
 ) -> Array:
@@ -356,8 +348,8 @@ def all_subsets_q(
             # a dot batched over F would be N tiny matmuls plus transposes of (K, B, N, H).
             goal_term = jnp.sum(goals[None, :, :, :, None] * w_goal[:, None], axis=-2)
         else:
-            goal_term = _matmul("bfj,kjh->kbfh", goals, w_goal, dtype)
-        obs_term = _matmul("bd,kdh->kbh", obs, w_obs, dtype)[:, :, None, :]
+            goal_term = matmul("bfj,kjh->kbfh", goals, w_goal, dtype)
+        obs_term = matmul("bd,kdh->kbh", obs, w_obs, dtype)[:, :, None, :]
         time_term = time[None, :, :, None] * w_time[:, None, None, :]
         return obs_term + goal_term + w_onehot[:, None, :, :] + time_term
 
@@ -369,12 +361,12 @@ def all_subsets_q(
     for layer in dense[1:]:
         kernel = layer["kernel"]  # rows: [h, obs, action features], as SkipMLP concatenates
         h = nn.relu(
-            _matmul("kbfh,khg->kbfg", h, kernel[:, :hidden], dtype)
+            matmul("kbfh,khg->kbfg", h, kernel[:, :hidden], dtype)
             + input_term(kernel[:, hidden:])
             + bias(layer)
         )
     out = tower["out"]
-    q = _matmul("kbfh,kho->kbfo", h, out["kernel"], dtype)[..., 0]
+    q = matmul("kbfh,kho->kbfo", h, out["kernel"], dtype)[..., 0]
     return q + out["bias"][:, 0, None, None]
 
 
@@ -845,9 +837,7 @@ def make_hsd3(
             n_subsets, goal_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
         ),
         critic=SubsetGoalCritic(
-            config.hidden,
-            config.depth,
-            config.matmul_dtype,
+            config.hidden, config.depth, config.matmul_dtype,
             channels=config.critic_input == "channels",
         ),  # fmt: skip
         policy_optimizer=policy_optimizer,
