@@ -192,7 +192,7 @@ class MultiRun(CompiledCalls):
             return self.trainer.init_from_envs(key, env_states)
         return self.trainer.init_from_envs(key, env_states, per_run["allowed"], per_run["uniform"])
 
-    def _allowed(self) -> dict[str, jax.Array]:
+    def _per_run(self) -> dict[str, jax.Array]:
         """Per run, as data (so HSD-3, SD and HSD-Bandit share one program): the goal-space mask
         and whether F is uniform in training (HSD-Bandit)."""
         r = self.num_runs
@@ -211,18 +211,18 @@ class MultiRun(CompiledCalls):
         one = jax.eval_shape(
             self._init_one, jax.random.PRNGKey(0),
             jax.eval_shape(self.trainer.reset_envs, self.trainer.env_keys(jax.random.PRNGKey(0))),
-            jax.tree.map(lambda x: x[0], self._allowed()),
+            jax.tree.map(lambda x: x[0], self._per_run()),
         )  # fmt: skip
         if hasattr(self.trainer, "run_axes"):
             return self.trainer.run_axes(one)
         return jax.tree.map(lambda _: 0, one)
 
-    def init(self, keys: jax.Array, allowed: jax.Array) -> Any:
-        def one(key, allowed):
+    def init(self, keys: jax.Array, per_run: dict[str, jax.Array]) -> Any:
+        def one(key, run_data):
             states = self.trainer.reset_envs(self.trainer.env_keys(key))
-            return self._init_one(key, states, allowed)
+            return self._init_one(key, states, run_data)
 
-        return jax.vmap(one, out_axes=self.axes)(keys, allowed)
+        return jax.vmap(one, out_axes=self.axes)(keys, per_run)
 
     def chunk(self, state: Any, length: int) -> tuple[Any, dict]:
         axes = self.axes
@@ -248,7 +248,7 @@ class MultiRun(CompiledCalls):
 
     def init_call(self) -> Any:
         """The R runs' initial state; every leaf its own buffer (the chunk donates it)."""
-        state = self._call("init", jax.jit(self.init), (self.keys(), self._allowed()))
+        state = self._call("init", jax.jit(self.init), (self.keys(), self._per_run()))
         return self._call("copy", jax.jit(lambda s: jax.tree.map(jnp.copy, s)), (state,))
 
     @functools.cached_property
