@@ -289,6 +289,24 @@ def test_gaps_lava_ends_the_episode(robot):
     assert traj["terminal"][hit, 4] == 1.0 and info["score"][hit, 4] == 0.0
 
 
+@pytest.mark.parametrize("robot", robots("gaps"))
+def test_gaps_start_platform_is_not_lava(robot):
+    # Noisy resets press feet up to 7 cm into the start platform, below the lava plane's height
+    # (5 cm under the platform tops): that is standing on the platform, not touching a gap.
+    env = make(robot, "gaps")
+    run = program(robot, "gaps")
+    no = np.zeros((B, env.mj_model.nq), bool), np.zeros((B, env.mj_model.nq), np.float32)
+    nov = np.zeros((B, env.mj_model.nv), bool), np.zeros((B, env.mj_model.nv), np.float32)
+    course = jax.tree.map(np.array, courses(env))
+    ended = []
+    for seed in range(12):
+        batch = jax.random.split(jax.random.PRNGKey(100 + seed), B)
+        _, _, traj = run(batch, *no, *nov, np.zeros(B, np.int32), np.zeros(B, np.int32), course,
+                         np.zeros(B, bool))  # fmt: skip
+        ended.append(np.asarray(traj["info"]["task_ended"]))
+    assert np.all(np.concatenate(ended) == 0.0)
+
+
 @pytest.mark.parametrize("robot", robots("pole_balance"))
 def test_pole_balance_failure(robot):
     _, (_, _, traj) = scripted(robot, "pole_balance")

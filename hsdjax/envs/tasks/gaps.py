@@ -19,10 +19,12 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from flax import struct
 
 from hsdjax.envs.tasks.base import (
     CORRIDOR_HALF_WIDTH,
+    PARK_Z,
     TaskConfig,
     TaskEnv,
     check_range,
@@ -62,13 +64,22 @@ class GapsCourse:
     platform_length: jax.Array  # (N,)
 
 
-def lava_touched(lava: int):
-    """A substep monitor: does any robot geom touch the lava geom `lava`?"""
+def lava_touched(lava: int, platforms: np.ndarray):
+    """A substep monitor: does any robot geom touch the lava geom `lava` inside a gap?
+
+    The lava plane is infinite and only 5 cm below the platforms' tops, so a foot pressed into a
+    platform (noisy resets start some robots up to 7 cm deep) reaches it through the platform.
+    A lava contact therefore counts only where none of the `platforms` geoms (the start platform
+    and the pool, parked ones excluded) lies above its x.
+    """
 
     def monitor(model, data):
         c = data._impl.contact
         involved = (c.geom[:, 0] == lava) | (c.geom[:, 1] == lava)
-        return {"lava": jnp.any(involved & (c.dist < 0))}
+        centre, half = model.geom_pos[platforms], model.geom_size[platforms, 0]
+        placed = centre[:, 2] > PARK_Z / 2
+        over = jnp.any(placed & (jnp.abs(c.pos[:, :1] - centre[:, 0]) <= half), axis=-1)
+        return {"lava": jnp.any(involved & (c.dist < 0) & ~over)}
 
     return monitor
 
@@ -96,7 +107,8 @@ class Gaps(TaskEnv):
 
     @property
     def monitor(self):
-        return lava_touched(int(self.geom_ids(["lava"])[0]))
+        platforms = np.concatenate([self.geom_ids(["start_platform"]), self.pool_ids])
+        return lava_touched(int(self.geom_ids(["lava"])[0]), platforms)
 
     def sample_course(self, key):
         c = self.config
