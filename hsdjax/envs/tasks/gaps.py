@@ -6,10 +6,11 @@ platform tops at z = 0. +1 when the torso passes the start of a platform for the
 Touching the lava at any physics substep ends the episode with reward -1 (terminal).
 
 The published code fills every gap with a lava box whose top is 5 cm below the platforms. Here
-one lava plane at z = -0.05 lies under the whole course: the platforms are solid above it, so
-the plane can only be touched inside a gap, as the boxes could, with one geom instead of one per
-gap. S^+ = [distance to the start of the next gap, to the start of the next platform, 1 if that
-platform is not yet reached].
+the lava is that level, z = -0.05, tested geometrically at every substep: a robot geom's lowest
+point below it inside a gap ends the episode. It is drawn as a plane that collides with nothing,
+so it costs no contact pairs (a colliding plane would add one per robot geom, and would hold up
+feet pressed deep into a platform). S^+ = [distance to the start of the next gap, to the start
+of the next platform, 1 if that platform is not yet reached].
 """
 
 from __future__ import annotations
@@ -64,22 +65,25 @@ class GapsCourse:
     platform_length: jax.Array  # (N,)
 
 
-def lava_touched(lava: int, platforms: np.ndarray):
-    """A substep monitor: does any robot geom touch the lava geom `lava` inside a gap?
+def lava_reached(geoms: np.ndarray, radius: np.ndarray, half_length: np.ndarray,
+                 platforms: np.ndarray):  # fmt: skip
+    """A substep monitor: does any robot geom reach the lava level inside a gap?
 
-    The lava plane is infinite and only 5 cm below the platforms' tops, so a foot pressed into a
-    platform (noisy resets start some robots up to 7 cm deep) reaches it through the platform.
-    A lava contact therefore counts only where none of the `platforms` geoms (the start platform
-    and the pool, parked ones excluded) lies above its x.
+    `geoms` are the robot's capsules (`half_length` > 0) and spheres (0). A capsule's lowest
+    point is on one of its two end spheres; an end counts when it dips below -LAVA_DEPTH where
+    no placed `platforms` geom (the start platform, the pool) lies above its x. A foot pressed
+    into a platform (noisy resets start some robots up to 7 cm deep) is standing, not in a gap.
     """
+    sign = jnp.array([-1.0, 1.0])[None, :, None]
 
     def monitor(model, data):
-        c = data._impl.contact
-        involved = (c.geom[:, 0] == lava) | (c.geom[:, 1] == lava)
+        axis = data.geom_xmat[geoms][:, :, 2]  # the geoms' local z in world coordinates
+        ends = data.geom_xpos[geoms][:, None] + sign * (half_length[:, None, None] * axis[:, None])
+        low = ends[..., 2] - radius[:, None] < -LAVA_DEPTH
         centre, half = model.geom_pos[platforms], model.geom_size[platforms, 0]
         placed = centre[:, 2] > PARK_Z / 2
-        over = jnp.any(placed & (jnp.abs(c.pos[:, :1] - centre[:, 0]) <= half), axis=-1)
-        return {"lava": jnp.any(involved & (c.dist < 0) & ~over)}
+        over = jnp.any(placed & (jnp.abs(ends[..., :1] - centre[:, 0]) <= half), axis=-1)
+        return {"lava": jnp.any(low & ~over)}
 
     return monitor
 
@@ -100,15 +104,21 @@ class Gaps(TaskEnv):
         )  # fmt: skip
         spec.worldbody.add_geom(
             name="lava", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[100, w, 0.1],
-            pos=[92, 0, -LAVA_DEPTH], contype=1, conaffinity=1, rgba=[1.0, 0.35, 0.05, 1],
+            pos=[92, 0, -LAVA_DEPTH], contype=0, conaffinity=0, rgba=[1.0, 0.35, 0.05, 1],
         )  # fmt: skip
         self.add_pool(spec, "platform", POOL, mujoco.mjtGeom.mjGEOM_BOX,
                       (c.platform_length[1] / 2, w, PLATFORM_HALF_THICKNESS))  # fmt: skip
 
     @property
     def monitor(self):
+        m, geoms = self.mj_model, self._robot_geoms
+        kinds = {mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE}
+        if not set(m.geom_type[geoms].tolist()) <= {int(k) for k in kinds}:
+            raise NotImplementedError("Gaps' lava test knows capsule and sphere robot geoms only")
+        capsule = m.geom_type[geoms] == mujoco.mjtGeom.mjGEOM_CAPSULE
+        half_length = np.where(capsule, m.geom_size[geoms, 1], 0.0).astype(np.float32)
         platforms = np.concatenate([self.geom_ids(["start_platform"]), self.pool_ids])
-        return lava_touched(int(self.geom_ids(["lava"])[0]), platforms)
+        return lava_reached(geoms, m.geom_size[geoms, 0].astype(np.float32), half_length, platforms)
 
     def sample_course(self, key):
         c = self.config
