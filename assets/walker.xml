@@ -9,6 +9,12 @@
   <option timestep="0.005" iterations="4" ls_iterations="8" solver="Newton">
     <flag eulerdamp="disable"/>
   </option>
+  <!-- MJX only (MuJoCo C ignores it): keep the 16 deepest of the candidate contacts per
+       condim, so an obstacle pool does not multiply the constraint solver's rows; 16 is 2.7x the most seen at once (6) in random-action rollouts of every task
+       (assets/README.md). -->
+  <custom>
+    <numeric name="max_contact_points" data="16"/>
+  </custom>
 
   <default>
     <joint damping="0.1" armature="0.01" limited="true" solimplimit="0 0.99 0.01"/>

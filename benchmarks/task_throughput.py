@@ -22,6 +22,7 @@ least the number of programs (16 for both robots at one batch size).
 from __future__ import annotations
 
 import argparse
+import copy
 import fcntl
 import json
 import subprocess
@@ -33,11 +34,23 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, time_runs, write_rows  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
+
+
+def without_cap(env):
+    """The same environment with the XML's `max_contact_points` removed (MJX's default)."""
+    m = copy.copy(env.mj_model)
+    m.numeric_data[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")] = -1
+    free = copy.copy(env)
+    free.mj_model, free.model = m, mjx.put_model(m, impl="jax")
+    free._template = mjx.make_data(free.model, impl="jax")
+    return free
 
 
 def rollout(env, n: int, steps: int, refresh_period: int = 8):
@@ -75,7 +88,9 @@ def wait_for_all(barrier: str, me: str, count: int, timeout_s: float = 900.0) ->
 
 def bench(robot: str, task: str, n: int, steps: int, repeats: int, lock: str | None = None,
           barrier: tuple[str, int] | None = None):  # fmt: skip
-    env = envs.make(robot, task)
+    capped = not task.endswith(UNCAPPED)
+    task = task.removesuffix(UNCAPPED)
+    env = envs.make(robot, task) if capped else without_cap(envs.make(robot, task))
     t0 = time.perf_counter()
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
     args = (jax.block_until_ready(states), jax.random.PRNGKey(1))
@@ -89,11 +104,15 @@ def bench(robot: str, task: str, n: int, steps: int, repeats: int, lock: str | N
         run_s, (resets, rewards) = time_runs(compiled, args, repeats)
     return {
         "robot": robot, "task": task, "envs": n, "steps_per_call": steps,
+        "contact_cap": capped, "candidate_contacts": int(env._template._impl.ncon),
         "geoms": int(env.mj_model.ngeom), "compile_s": round(compile_s, 2),
         "steps_per_s": round(n * steps / run_s, 1),
         "resets_per_step": round(float(resets) / steps, 2),
         "reward_per_step": round(float(rewards) / (n * steps), 4),
     }  # fmt: skip
+
+
+UNCAPPED = "/uncapped"  # a task name with this suffix runs without the contact cap
 
 
 def worker(spec: str, steps: int, repeats: int, lock: str, barrier: str, count: int) -> None:
@@ -114,6 +133,8 @@ def main(argv=None) -> None:
     p.add_argument("--envs", nargs="+", type=int, default=[1024, 4096, 16384] if gpu else [16])
     p.add_argument("--steps", type=int, default=100 if gpu else 10)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--uncapped", nargs="*", default=[], choices=envs.TASKS,
+                   help="also time these tasks without the robots' contact cap")  # fmt: skip
     p.add_argument("--jobs", type=int, default=1, help="worker processes compiling at once")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     p.add_argument("--lock", default=None, help=argparse.SUPPRESS)
@@ -125,7 +146,8 @@ def main(argv=None) -> None:
     if args.worker:
         return worker(args.worker, args.steps, args.repeats, args.lock, args.barrier, args.count)
 
-    specs = [(r, t, n) for r in args.robots for n in args.envs for t in ("pretrain", *args.tasks)]
+    tasks = ("pretrain", *args.tasks, *(t + UNCAPPED for t in args.uncapped))
+    specs = [(r, t, n) for r in args.robots for n in args.envs for t in tasks]
     facts = device_facts()
     rows: list[dict] = []
     lock = tempfile.NamedTemporaryFile(prefix="task_throughput_", suffix=".lock").name
@@ -158,11 +180,13 @@ def main(argv=None) -> None:
                 continue
             rows.append(row)
             same = [r for r in rows if r["robot"] == row["robot"] and r["envs"] == row["envs"]]
-            floor = next((r["steps_per_s"] for r in same if r["task"] == "pretrain"), None)
+            floor = next((r["steps_per_s"] for r in same
+                          if r["task"] == "pretrain" and r["contact_cap"]), None)  # fmt: skip
             row["vs_floor_only"] = round(row["steps_per_s"] / floor, 3) if floor else None
             path = write_rows("task_throughput", facts, rows, args)
             share = f"{row['vs_floor_only']:.0%}" if floor else "?"
-            print(f"{row['robot']:9s} {row['task']:14s} {row['envs']:6d} envs "
+            name = row["task"] + ("" if row["contact_cap"] else UNCAPPED)
+            print(f"{row['robot']:9s} {name:23s} {row['envs']:6d} envs "
                   f"{row['steps_per_s']:>11,.0f}/s ({share} of floor-only)  "
                   f"compile {row['compile_s']:.0f} s", flush=True)  # fmt: skip
     print("wrote", path)

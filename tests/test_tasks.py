@@ -25,16 +25,19 @@ and the reference, typed in here.
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
 
 import hsdjax.envs as envs
+from hsdjax.envs import physics
 
 B, T = 8, 3
 
@@ -305,6 +308,51 @@ def test_gaps_start_platform_is_not_lava(robot):
                          np.zeros(B, bool))  # fmt: skip
         ended.append(np.asarray(traj["info"]["task_ended"]))
     assert np.all(np.concatenate(ended) == 0.0)
+
+
+def uncapped(mj_model):
+    """`mj_model` without the robots' MJX contact cap (`max_contact_points`)."""
+    m = copy.copy(mj_model)
+    m.numeric_data[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")] = -1
+    return m
+
+
+@pytest.mark.parametrize("robot", robots("stairs"))
+def test_contact_cap_keeps_the_physics_on_stairs(robot):
+    # The robots' XML keep only the deepest `max_contact_points` contacts; with five step boxes
+    # MJX would emit several times more, nearly all inactive. Robots dropped onto the stairs at
+    # 16 places (up, platform edges, down), random actions: capped and uncapped MJX agree.
+    env = make(robot, "stairs")
+    cap = int(env.mj_model.numeric("max_contact_points").data[0])
+    models = env.model, mjx.put_model(uncapped(env.mj_model), impl="jax")
+    n, steps = 16, 12
+    course = jax.jit(jax.vmap(env.sample_course))(jax.random.split(jax.random.PRNGKey(3), n))
+    piece = np.linspace(1, 2 * env.config.num_steps - 1, n).astype(int)
+    x = course.start[np.arange(n), piece] + 0.4 * course.length[np.arange(n), piece]
+    height = course.height[np.arange(n), piece]
+    qpos = np.tile(env.mj_model.qpos0, (n, 1)).astype(np.float32)
+    qpos[:, X_QPOS[robot]], qpos[:, Z_QPOS[robot]] = x, height + 1.25
+    actions = jax.random.uniform(jax.random.PRNGKey(4), (steps, n, env.spec.action_size),
+                                 minval=-1.0, maxval=1.0)  # fmt: skip
+
+    def rollout(model):
+        def one(course, qpos, actions):
+            data = mjx.make_data(model, impl="jax").replace(qpos=qpos)
+
+            def body(d, a):
+                m = env.arrange(model, course, env.torso_x(d))
+                d, _ = physics.control_step(m, d, a, env.substeps)
+                return d, (d.qpos, jnp.sum(d._impl.contact.dist < 0))
+
+            return jax.lax.scan(body, data, actions)[1]
+
+        return jax.jit(jax.vmap(one, in_axes=(0, 0, 1)))(course, qpos, actions)
+
+    (q_cap, active_cap), (q_all, active_all) = rollout(models[0]), rollout(models[1])
+    assert mjx.make_data(models[1], impl="jax")._impl.ncon > 4 * cap  # the cap matters here
+    assert 0 < int(active_all.max()) <= cap  # contacts with the steps happen, within the cap
+    np.testing.assert_allclose(q_cap, q_all, atol=2e-4)
+    np.testing.assert_array_equal(active_cap, active_all)
 
 
 @pytest.mark.parametrize("robot", robots("pole_balance"))
