@@ -43,10 +43,19 @@ from common import device_facts, time_runs, write_rows  # noqa: E402
 from hsdjax import envs  # noqa: E402
 
 
+def contact_cap(mj_model) -> int | None:
+    """The model's MJX `max_contact_points`, None if it has none."""
+    i = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
+    return int(mj_model.numeric_data[i]) if i >= 0 else None
+
+
 def without_cap(env):
     """The same environment with the XML's `max_contact_points` removed (MJX's default)."""
     m = copy.copy(env.mj_model)
-    m.numeric_data[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")] = -1
+    cap = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
+    if cap < 0:
+        return env
+    m.numeric_data[cap] = -1
     free = copy.copy(env)
     free.mj_model, free.model = m, mjx.put_model(m, impl="jax")
     free._template = mjx.make_data(free.model, impl="jax")

@@ -317,9 +317,9 @@ def uncapped(mj_model):
     return m
 
 
-@pytest.mark.parametrize("robot", robots("stairs"))
+@pytest.mark.parametrize("robot", ["walker"])  # the Humanoid has no cap (assets/README.md)
 def test_contact_cap_keeps_the_physics_on_stairs(robot):
-    # The robots' XML keep only the deepest `max_contact_points` contacts; with five step boxes
+    # The Walker's XML keeps only the deepest `max_contact_points` contacts; with five step boxes
     # MJX would emit several times more, nearly all inactive. Robots dropped onto the stairs at
     # 16 places (up, platform edges, down), random actions: capped and uncapped MJX agree.
     env = make(robot, "stairs")
