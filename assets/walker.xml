@@ -10,8 +10,8 @@
     <flag eulerdamp="disable"/>
   </option>
   <!-- MJX only (MuJoCo C ignores it): keep the 16 deepest of the candidate contacts per
-       condim, so an obstacle pool does not multiply the constraint solver's rows; 16 is 2.7x the most seen at once (6) in random-action rollouts of every task
-       (assets/README.md). -->
+       condim, so an obstacle pool does not multiply the constraint solver's rows; 16 is 2.7x
+       the most seen at once (6) in random-action rollouts of every task (assets/README.md). -->
   <custom>
     <numeric name="max_contact_points" data="16"/>
   </custom>

@@ -27,9 +27,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, time_runs, write_rows  # noqa: E402
-from task_throughput import contact_cap, rollout, without_cap  # noqa: E402
+from task_throughput import rollout, without_cap  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
+from hsdjax.envs import physics  # noqa: E402
 
 
 def active_contacts(env, n: int, steps: int) -> np.ndarray:
@@ -78,7 +79,7 @@ def main(argv=None) -> None:
             active = active_contacts(free, args.envs, args.steps)
             row = {
                 "robot": robot, "task": task, "envs": args.envs, "steps": args.steps,
-                "cap": contact_cap(env.mj_model),
+                "cap": physics.contact_cap(env.mj_model),
                 "candidates_capped": int(env._template._impl.ncon),
                 "candidates_uncapped": int(free._template._impl.ncon),
                 "active_max": int(active.max()),

@@ -34,30 +34,23 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import mujoco
 from mujoco import mjx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, time_runs, write_rows  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
-
-
-def contact_cap(mj_model) -> int | None:
-    """The model's MJX `max_contact_points`, None if it has none."""
-    i = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
-    return int(mj_model.numeric_data[i]) if i >= 0 else None
+from hsdjax.envs import physics  # noqa: E402
 
 
 def without_cap(env):
-    """The same environment with the XML's `max_contact_points` removed (MJX's default)."""
-    m = copy.copy(env.mj_model)
-    cap = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
-    if cap < 0:
+    """The same environment with the XML's contact cap lifted (the model fields and the data
+    template that MJX sizes its contacts from)."""
+    if physics.contact_cap(env.mj_model) is None:
         return env
-    m.numeric_data[cap] = -1
     free = copy.copy(env)
-    free.mj_model, free.model = m, mjx.put_model(m, impl="jax")
+    free.mj_model = physics.without_contact_cap(env.mj_model)
+    free.model = mjx.put_model(free.mj_model, impl="jax")
     free._template = mjx.make_data(free.model, impl="jax")
     return free
 
@@ -99,7 +92,8 @@ def bench(robot: str, task: str, n: int, steps: int, repeats: int, lock: str | N
           barrier: tuple[str, int] | None = None):  # fmt: skip
     capped = not task.endswith(UNCAPPED)
     task = task.removesuffix(UNCAPPED)
-    env = envs.make(robot, task) if capped else without_cap(envs.make(robot, task))
+    env = envs.make(robot, task)
+    env = env if capped else without_cap(env)
     t0 = time.perf_counter()
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
     args = (jax.block_until_ready(states), jax.random.PRNGKey(1))

@@ -25,13 +25,11 @@ and the reference, typed in here.
 
 from __future__ import annotations
 
-import copy
 import functools
 import os
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
@@ -310,21 +308,14 @@ def test_gaps_start_platform_is_not_lava(robot):
     assert np.all(np.concatenate(ended) == 0.0)
 
 
-def uncapped(mj_model):
-    """`mj_model` without the robots' MJX contact cap (`max_contact_points`)."""
-    m = copy.copy(mj_model)
-    m.numeric_data[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")] = -1
-    return m
-
-
 @pytest.mark.parametrize("robot", ["walker"])  # the Humanoid has no cap (assets/README.md)
 def test_contact_cap_keeps_the_physics_on_stairs(robot):
     # The Walker's XML keeps only the deepest `max_contact_points` contacts; with five step boxes
     # MJX would emit several times more, nearly all inactive. Robots dropped onto the stairs at
     # 16 places (up, platform edges, down), random actions: capped and uncapped MJX agree.
     env = make(robot, "stairs")
-    cap = int(env.mj_model.numeric("max_contact_points").data[0])
-    models = env.model, mjx.put_model(uncapped(env.mj_model), impl="jax")
+    cap = physics.contact_cap(env.mj_model)
+    models = env.model, mjx.put_model(physics.without_contact_cap(env.mj_model), impl="jax")
     n, steps = 16, 12
     course = jax.jit(jax.vmap(env.sample_course))(jax.random.split(jax.random.PRNGKey(3), n))
     piece = np.linspace(1, 2 * env.config.num_steps - 1, n).astype(int)

@@ -9,11 +9,13 @@ fraction of the cost (it is tested against MuJoCo C's `cfrc_ext`).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 from mujoco.mjx._src import support
@@ -129,3 +131,18 @@ def is_finite_state(data: mjx.Data, max_abs_qvel: float) -> jax.Array:
     finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
     bounded = jnp.all(jnp.abs(data.qvel) < max_abs_qvel)
     return finite & bounded
+
+
+def contact_cap(mj_model: mujoco.MjModel) -> int | None:
+    """The model's MJX contact cap (numeric `max_contact_points`, assets/README.md), or None."""
+    i = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
+    return int(mj_model.numeric_data[i]) if i >= 0 else None
+
+
+def without_contact_cap(mj_model: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of `mj_model` with MJX's contact cap lifted (MJX's default: every candidate)."""
+    m = copy.copy(mj_model)
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
+    if i >= 0:
+        m.numeric_data[i] = -1
+    return m
