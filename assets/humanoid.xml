@@ -11,6 +11,12 @@
   <option timestep="0.005" iterations="4" ls_iterations="8" solver="Newton">
     <flag eulerdamp="disable"/>
   </option>
+  <!-- MJX only (MuJoCo C ignores it): keep the 24 deepest of the candidate contacts per
+       condim, so an obstacle pool does not multiply the constraint solver's rows; 24 is 3x the
+       most seen at once (8) in random-action rollouts of every task (assets/README.md). -->
+  <custom>
+    <numeric name="max_contact_points" data="24"/>
+  </custom>
   <statistic extent="2" center="0 0 1"/>
 
   <default>

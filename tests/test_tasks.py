@@ -308,14 +308,19 @@ def test_gaps_start_platform_is_not_lava(robot):
     assert np.all(np.concatenate(ended) == 0.0)
 
 
-@pytest.mark.parametrize("robot", ["walker"])  # the Humanoid has no cap (assets/README.md)
+@pytest.mark.parametrize("robot", envs.ROBOTS)
 def test_contact_cap_keeps_the_physics_on_stairs(robot):
-    # The Walker's XML keeps only the deepest `max_contact_points` contacts; with five step boxes
-    # MJX would emit several times more, nearly all inactive. Robots dropped onto the stairs at
-    # 16 places (up, platform edges, down), random actions: capped and uncapped MJX agree.
+    # The XMLs keep only the deepest `max_contact_points` contacts; with five step boxes MJX
+    # would emit several times more, nearly all inactive. States come from robots dropped onto
+    # the stairs at 16 places (up, platform edges, down) under random actions, simulated
+    # without the cap; from each state, one capped and one uncapped physics step must keep the
+    # same active contacts and reach the same next state. (Whole trajectories are no test:
+    # a contact at distance ~0 switches on or off with float rounding, and its impulse then
+    # sends a falling Humanoid 0.1 rad elsewhere within two control steps; a 1e-6 m nudge of
+    # the uncapped start does the same.)
     env = make(robot, "stairs")
     cap = physics.contact_cap(env.mj_model)
-    models = env.model, mjx.put_model(physics.without_contact_cap(env.mj_model), impl="jax")
+    capped, free = env.model, mjx.put_model(physics.without_contact_cap(env.mj_model), impl="jax")
     n, steps = 16, 12
     course = jax.jit(jax.vmap(env.sample_course))(jax.random.split(jax.random.PRNGKey(3), n))
     piece = np.linspace(1, 2 * env.config.num_steps - 1, n).astype(int)
@@ -325,25 +330,42 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
     qpos[:, X_QPOS[robot]], qpos[:, Z_QPOS[robot]] = x, height + 1.25
     actions = jax.random.uniform(jax.random.PRNGKey(4), (steps, n, env.spec.action_size),
                                  minval=-1.0, maxval=1.0)  # fmt: skip
+    state = ("qpos", "qvel", "ctrl", "qacc_warmstart")
 
-    def rollout(model):
-        def one(course, qpos, actions):
-            data = mjx.make_data(model, impl="jax").replace(qpos=qpos)
+    def visited(course, qpos, actions):  # the uncapped states at every substep
+        def control(d, a):
+            m = env.arrange(free, course, env.torso_x(d))
 
-            def body(d, a):
-                m = env.arrange(model, course, env.torso_x(d))
-                d, _ = physics.control_step(m, d, a, env.substeps)
-                return d, (d.qpos, jnp.sum(d._impl.contact.dist < 0))
+            def substep(d, _):
+                return mjx.step(m, d), {k: getattr(d, k) for k in state}
 
-            return jax.lax.scan(body, data, actions)[1]
+            return jax.lax.scan(substep, d.replace(ctrl=a), None, length=env.substeps)
 
-        return jax.jit(jax.vmap(one, in_axes=(0, 0, 1)))(course, qpos, actions)
+        data = mjx.make_data(free, impl="jax").replace(qpos=qpos)
+        return jax.lax.scan(control, data, actions)[1]
 
-    (q_cap, active_cap), (q_all, active_all) = rollout(models[0]), rollout(models[1])
-    assert mjx.make_data(models[1], impl="jax")._impl.ncon > 4 * cap  # the cap matters here
-    assert 0 < int(active_all.max()) <= cap  # contacts with the steps happen, within the cap
-    np.testing.assert_allclose(q_cap, q_all, atol=2e-4)
-    np.testing.assert_array_equal(active_cap, active_all)
+    def one_step(model, course, s):
+        d = mjx.make_data(model, impl="jax").replace(**s)
+        d = mjx.step(env.arrange(model, course, env.torso_x(d)), d)
+        dist = d._impl.contact.dist
+        deepest = jnp.sort(jnp.where(dist < 0, dist, jnp.inf))[:cap]  # the active ones, sorted
+        return d.qpos, d.qvel, deepest
+
+    states = jax.jit(jax.vmap(visited, in_axes=(0, 0, 1)))(course, qpos, actions)
+    states = jax.tree.map(lambda v: v.reshape(n, -1, v.shape[-1]), states)  # (env, substep, .)
+    step_all = jax.jit(jax.vmap(jax.vmap(one_step, in_axes=(None, None, 0)), in_axes=(None, 0, 0)),
+                       static_argnums=())  # fmt: skip
+    qc, vc, active_c = step_all(capped, course, states)
+    qa, va, active_a = step_all(free, course, states)
+    active_a = np.asarray(active_a)
+    assert mjx.make_data(free, impl="jax")._impl.ncon > 3 * cap  # the cap matters here
+    on_steps = np.isfinite(active_a).sum(-1)
+    assert 0 < on_steps.max() < cap  # contacts happen, within the cap
+    np.testing.assert_array_equal(np.isfinite(active_c), np.isfinite(active_a))
+    np.testing.assert_allclose(np.where(np.isfinite(active_a), active_c, 0),
+                               np.where(np.isfinite(active_a), active_a, 0), atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(qc, qa, atol=1e-5)
+    np.testing.assert_allclose(vc, va, rtol=1e-4, atol=1e-3)
 
 
 @pytest.mark.parametrize("robot", robots("pole_balance"))
