@@ -353,8 +353,7 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
 
     states = jax.jit(jax.vmap(visited, in_axes=(0, 0, 1)))(course, qpos, actions)
     states = jax.tree.map(lambda v: v.reshape(n, -1, v.shape[-1]), states)  # (env, substep, .)
-    step_all = jax.jit(jax.vmap(jax.vmap(one_step, in_axes=(None, None, 0)), in_axes=(None, 0, 0)),
-                       static_argnums=())  # fmt: skip
+    step_all = jax.jit(jax.vmap(jax.vmap(one_step, in_axes=(None, None, 0)), in_axes=(None, 0, 0)))
     qc, vc, active_c = step_all(capped, course, states)
     qa, va, active_a = step_all(free, course, states)
     active_a = np.asarray(active_a)
