@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from hsdjax import goal_spaces as gs
-from hsdjax.train import PRESET_NAMES, SkillPretrainConfig, make_pretrain, preset, pretrain
+from hsdjax.train import PRESET_NAMES, SkillPretrainConfig, driver, make_pretrain, preset, pretrain
 from hsdjax.train.checkpoint import Checkpointer, load_skill
 from hsdjax.train.logging import RunLogger
 from hsdjax.train.pretrain import Pretrainer
@@ -252,6 +252,22 @@ def test_resume_refuses_other_config(resumed, monkeypatch):
     monkeypatch.setattr(Pretrainer, "init", lambda self, key: None)
     with pytest.raises(ValueError, match=r"different configuration.*batch_size"):
         pretrain(preset("walker", "smoke", batch_size=16), out_dir=out, resume=True)
+
+
+def test_non_finite_parameters_are_not_checkpointed_or_exported(tmp_path, monkeypatch):
+    # Poison the parameters the driver hands back (host side: nothing compiles again).
+    chunks = driver.chunks
+
+    def poisoned(*args, **kwargs):
+        for state, done in chunks(*args, **kwargs):
+            bad = jax.tree.map(lambda x: x * jnp.nan, state.sac.actor_params)
+            yield state.replace(sac=state.sac.replace(actor_params=bad)), done
+
+    monkeypatch.setattr(driver, "chunks", poisoned)
+    with pytest.raises(FloatingPointError, match="non-finite parameters at iteration 3"):
+        _run(preset("walker", "smoke"), tmp_path)
+    assert Checkpointer(tmp_path / "checkpoints").latest_step() is None
+    assert not (tmp_path / "skill" / "skill.json").exists()
 
 
 def test_resume_without_checkpoint_raises(tmp_path, monkeypatch):

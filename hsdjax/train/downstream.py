@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hsdjax import goal_spaces as gs
-from hsdjax.train import flat_sac
+from hsdjax.train import driver, flat_sac
 from hsdjax.train import hsd3 as hsd3_train
 from hsdjax.train.checkpoint import Checkpointer, Skill, config_changes, load_skill
 from hsdjax.train.compiled import CompiledCalls
@@ -313,11 +313,6 @@ class DownstreamResult:
         return RunView(self.config.run, mr.run_state(self.state, r), mr.trainer, ev)
 
 
-def _finite(tree: Any) -> bool:
-    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
-
-
 def evaluation_line(evaluation: dict, iteration: int, samples: int) -> dict:
     ret = np.asarray(evaluation["return"], np.float64)
     score = np.asarray(evaluation["score"], np.float64)
@@ -349,9 +344,10 @@ def train(
     from hsdjax.train import logging as run_logging
 
     # The driver's own fields do not enter the compiled programs.
-    driver = dict(checkpoint_every=0, time_budget_min=0.0)
+    driver_fields = dict(checkpoint_every=0, time_budget_min=0.0)
     if multirun is not None and (
-        dataclasses.replace(multirun.config, **driver) != dataclasses.replace(config, **driver)
+        dataclasses.replace(multirun.config, **driver_fields)
+        != dataclasses.replace(config, **driver_fields)
     ):
         raise ValueError("multirun was built for another configuration")
     mr = multirun or make_multirun(config, skill, compiler_options)
@@ -376,20 +372,17 @@ def train(
     evaluations: list[dict] = []
     last_eval = None
     t_start = time.perf_counter()
-    budget_s = config.time_budget_min * 60.0
-    it = int(np.asarray(state.iteration).reshape(-1)[0])
-    start_iter = it
-    stop = False
+    iteration_of = lambda s: int(np.asarray(s.iteration).reshape(-1)[0])  # noqa: E731
+    it = start_iter = iteration_of(state)
     try:
-        while it < run_cfg.iterations and not stop:
-            length = min(run_cfg.chunk_iterations, run_cfg.iterations - it)
-            t0 = time.perf_counter()
-            state, stats = mr.chunk_call(state, length)
-            stats = jax.device_get(stats)
-            dt = time.perf_counter() - t0
-            it = int(np.asarray(state.iteration).reshape(-1)[0])
+        calls = driver.chunks(
+            mr.chunk_call, state, iteration_of=iteration_of, iterations=run_cfg.iterations,
+            chunk_iterations=run_cfg.chunk_iterations, time_budget_min=config.time_budget_min,
+        )  # fmt: skip
+        for state, done in calls:
+            it, length, dt = done.iteration, done.length, done.seconds
             samples = int(np.asarray(state.samples).reshape(-1)[0])
-            record = {k: float(np.mean(v)) for k, v in stats.items()}
+            record = {k: float(np.mean(v)) for k, v in done.stats.items()}
             record.update(
                 iteration=it, samples=samples, runs=mr.num_runs, chunk_s=dt,
                 env_steps_per_s=mr.num_runs * length * run_cfg.samples_per_iter / dt,
@@ -398,11 +391,7 @@ def train(
             bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
             if bad:
                 record["nonfinite_metrics"] = ",".join(bad)
-            # Out of time: this chunk is the last, evaluated and checkpointed like the end.
-            stop = bool(budget_s) and time.perf_counter() - t_start >= budget_s
-            last = stop or it >= run_cfg.iterations
-            due_eval = (run_cfg.eval_every and it % run_cfg.eval_every < length) or last
-            if due_eval:
+            if done.due(run_cfg.eval_every):
                 key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
                 last_eval = mr.eval_call(state, key)
                 line = evaluation_line(last_eval, it, samples)
@@ -419,13 +408,10 @@ def train(
             elif progress:
                 print(f"iter {it}/{run_cfg.iterations} samples {samples} x {mr.num_runs} runs "
                       f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
-            due_ckpt = config.checkpoint_every and it % config.checkpoint_every < length
-            if ckpt is not None and (due_ckpt or last):
-                if not _finite(state.agent):
-                    raise FloatingPointError(
-                        f"non-finite parameters at iteration {it}: not checkpointed "
-                        f"(the last good checkpoint is step {ckpt.latest_step()})"
-                    )
+            if ckpt is not None and done.due(config.checkpoint_every):
+                driver.require_finite(state.agent, f"parameters at iteration {it}: not "
+                                      f"checkpointed (the last good checkpoint is step "
+                                      f"{ckpt.latest_step()})")  # fmt: skip
                 ckpt.save(it, state, config_json)
     finally:
         if ckpt is not None:

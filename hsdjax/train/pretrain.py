@@ -33,6 +33,7 @@ from hsdjax import goal_spaces as gs
 from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
+from hsdjax.train import driver
 from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
@@ -633,21 +634,14 @@ def pretrain(
     controllability = jax.jit(trainer.controllability)
     names = gs.subset_names(trainer.env.goal_space)
 
-    start_iter = int(state.iteration)
     t_start, last_eval, last_ctrl = time.perf_counter(), None, None
-    it = start_iter
-    budget_s = config.time_budget_min * 60.0
-    stop = config.iterations
-    while it < stop:
-        length = min(config.chunk_iterations, config.iterations - it)
-        t0 = time.perf_counter()
-        state, stats = chunk(state, length)
-        stats = jax.device_get(stats)
-        dt = time.perf_counter() - t0
-        it = int(state.iteration)
-        if budget_s and time.perf_counter() - t_start >= budget_s:
-            stop = it  # out of time: this chunk is the last; evaluate and save below
-        record = {k: float(v) for k, v in stats.items()}
+    it = start_iter = int(state.iteration)
+    calls = driver.chunks(chunk, state, iteration_of=lambda s: int(s.iteration),
+                          iterations=config.iterations, chunk_iterations=config.chunk_iterations,
+                          time_budget_min=config.time_budget_min)  # fmt: skip
+    for state, done in calls:
+        it, length, dt = done.iteration, done.length, done.seconds
+        record = {k: float(v) for k, v in done.stats.items()}
         record.update(
             iteration=it,
             samples=int(state.samples),
@@ -655,8 +649,7 @@ def pretrain(
             env_steps_per_s=length * config.samples_per_iter / dt,
             updates_per_s=length * config.updates_per_iter / dt,
         )
-        due_eval = config.eval_every and it % config.eval_every < length or it >= stop
-        if due_eval:
+        if done.due(config.eval_every):
             last_eval = jax.device_get(evaluate(state.sac.actor_params))
             key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
             last_ctrl = np.asarray(controllability(state, key))
@@ -667,13 +660,16 @@ def pretrain(
         elif progress:
             print(f"iter {it}/{config.iterations} samples {record['samples']} "
                   f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
-        due_ckpt = config.checkpoint_every and it % config.checkpoint_every < length
-        if ckpt is not None and (due_ckpt or it >= stop):
+        if ckpt is not None and done.due(config.checkpoint_every):
+            driver.require_finite((state.sac, state.reach), f"parameters at iteration {it}: "
+                                  f"not checkpointed (the last good checkpoint is step "
+                                  f"{ckpt.latest_step()})")  # fmt: skip
             ckpt.save(it, state, config.to_json())
     wall = time.perf_counter() - t_start
     if out is not None:
         ckpt.wait()
         ckpt.close()
+        driver.require_finite(state.sac.actor_params, "skill parameters: not exported")
         export_skill(out / "skill", trainer, state.sac.actor_params)
         if last_eval is not None:
             (out / "final_evaluation.json").write_text(json.dumps({

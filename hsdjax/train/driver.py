@@ -1,0 +1,74 @@
+"""The host loop around compiled chunks, shared by pre-training and downstream training.
+
+A training run is a sequence of compiled calls (`chunk(state, length) -> (state, stats)`, each
+`length` iterations inside one `lax.scan`); between them, and only there, Python logs,
+evaluates and checkpoints. `chunks` runs that sequence and says after each call what is due;
+`require_finite` guards checkpoints and exported skills against non-finite parameters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkDone:
+    """What one compiled call did, seen from the host."""
+
+    iteration: int  # iterations done after this chunk
+    length: int  # iterations in this chunk
+    seconds: float  # wall-clock of the call, stats transfer included
+    stats: dict  # the chunk's metrics, on the host
+    out_of_time: bool  # the time budget ran out: this chunk is the last
+    last: bool  # the schedule ended or the time budget ran out
+
+    def due(self, every: int) -> bool:
+        """Whether a period of `every` iterations ends in this chunk; always on the last chunk
+        (so the run ends evaluated and checkpointed), never for `every` = 0 otherwise."""
+        return bool(every) and self.iteration % every < self.length or self.last
+
+
+def chunks(
+    chunk: Callable[[Any, int], tuple[Any, Any]],
+    state: Any,
+    *,
+    iteration_of: Callable[[Any], int],
+    iterations: int,
+    chunk_iterations: int,
+    time_budget_min: float = 0.0,
+) -> Iterator[tuple[Any, ChunkDone]]:
+    """Calls `chunk` until `iterations` are done or `time_budget_min` has passed (0: no budget),
+    yielding the new state and a `ChunkDone` after each call. The budget is checked after a
+    chunk, so the run stops at the first chunk that ends past it (compilation counts)."""
+    budget_s = time_budget_min * 60.0
+    t_start = time.perf_counter()
+    it = iteration_of(state)
+    while it < iterations:
+        length = min(chunk_iterations, iterations - it)
+        t0 = time.perf_counter()
+        state, stats = chunk(state, length)
+        stats = jax.device_get(stats)
+        seconds = time.perf_counter() - t0
+        it = iteration_of(state)
+        out_of_time = bool(budget_s) and time.perf_counter() - t_start >= budget_s
+        yield state, ChunkDone(it, length, seconds, stats, out_of_time,
+                               out_of_time or it >= iterations)  # fmt: skip
+        if out_of_time:
+            return
+
+
+def require_finite(tree: Any, what: str) -> None:
+    """Raises FloatingPointError("non-finite " + what) if a floating leaf of `tree` is not
+    finite (one device reduction per leaf; called only before a checkpoint or an export)."""
+    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    if not all(bool(jnp.all(jnp.isfinite(x))) for x in leaves):
+        raise FloatingPointError(f"non-finite {what}")
+
+
+__all__ = ["ChunkDone", "chunks", "require_finite"]
