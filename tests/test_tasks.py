@@ -330,32 +330,31 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
     qpos[:, X_QPOS[robot]], qpos[:, Z_QPOS[robot]] = x, height + 1.25
     actions = jax.random.uniform(jax.random.PRNGKey(4), (steps, n, env.spec.action_size),
                                  minval=-1.0, maxval=1.0)  # fmt: skip
-    state = ("qpos", "qvel", "ctrl", "qacc_warmstart")
-
-    def visited(course, qpos, actions):  # the uncapped states at every substep
-        def control(d, a):
-            m = env.arrange(free, course, env.torso_x(d))
-
-            def substep(d, _):
-                return mjx.step(m, d), {k: getattr(d, k) for k in state}
-
-            return jax.lax.scan(substep, d.replace(ctrl=a), None, length=env.substeps)
-
-        data = mjx.make_data(free, impl="jax").replace(qpos=qpos)
-        return jax.lax.scan(control, data, actions)[1]
+    fields = ("qpos", "qvel", "ctrl", "qacc_warmstart")  # what a step starts from
 
     def one_step(model, course, s):
         d = mjx.make_data(model, impl="jax").replace(**s)
         d = mjx.step(env.arrange(model, course, env.torso_x(d)), d)
         dist = d._impl.contact.dist
         deepest = jnp.sort(jnp.where(dist < 0, dist, jnp.inf))[:cap]  # the active ones, sorted
-        return d.qpos, d.qvel, deepest
+        return {k: getattr(d, k) for k in fields}, deepest
 
-    states = jax.jit(jax.vmap(visited, in_axes=(0, 0, 1)))(course, qpos, actions)
-    states = jax.tree.map(lambda v: v.reshape(n, -1, v.shape[-1]), states)  # (env, substep, .)
-    step_all = jax.jit(jax.vmap(jax.vmap(one_step, in_axes=(None, None, 0)), in_axes=(None, 0, 0)))
-    qc, vc, active_c = step_all(capped, course, states)
-    qa, va, active_a = step_all(free, course, states)
+    def stacked(outs):  # qpos, qvel, active contacts as (robot, substep, .)
+        parts = [(o[0]["qpos"], o[0]["qvel"], o[1]) for o in outs]
+        return [np.stack(x, 1) for x in zip(*parts, strict=True)]
+
+    # The uncapped step also makes the rollout, in a Python loop: one compilation per model.
+    step = jax.jit(jax.vmap(one_step, in_axes=(None, 0, 0)))  # batched over the robots
+    d0 = mjx.make_data(free, impl="jax")
+    s = {k: jnp.broadcast_to(getattr(d0, k), (n, *getattr(d0, k).shape)) for k in fields}
+    s["qpos"] = jnp.asarray(qpos)
+    out_a, out_c = [], []
+    for t in range(steps * env.substeps):
+        s["ctrl"] = actions[t // env.substeps]
+        out_c.append(step(capped, course, s))
+        out_a.append(step(free, course, s))
+        s = dict(out_a[-1][0])
+    (qa, va, active_a), (qc, vc, active_c) = stacked(out_a), stacked(out_c)
     active_a = np.asarray(active_a)
     assert mjx.make_data(free, impl="jax")._impl.ncon > 3 * cap  # the cap matters here
     on_steps = np.isfinite(active_a).sum(-1)

@@ -639,48 +639,57 @@ def pretrain(
     calls = driver.chunks(chunk, state, iteration_of=lambda s: int(s.iteration),
                           iterations=config.iterations, chunk_iterations=config.chunk_iterations,
                           time_budget_min=config.time_budget_min)  # fmt: skip
-    for state, done in calls:
-        it, length, dt = done.iteration, done.length, done.seconds
-        record = {k: float(v) for k, v in done.stats.items()}
-        record.update(
-            iteration=it,
-            samples=int(state.samples),
-            chunk_s=dt,
-            env_steps_per_s=length * config.samples_per_iter / dt,
-            updates_per_s=length * config.updates_per_iter / dt,
-        )
-        if done.due(config.eval_every):
-            last_eval = jax.device_get(evaluate(state.sac.actor_params))
-            key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
-            last_ctrl = np.asarray(controllability(state, key))
-            record.update(eval_summary(last_eval, last_ctrl, names))
+    try:
+        for state, done in calls:
+            it, length, dt = done.iteration, done.length, done.seconds
+            record = {k: float(v) for k, v in done.stats.items()}
+            record.update(
+                iteration=it,
+                samples=int(state.samples),
+                chunk_s=dt,
+                env_steps_per_s=length * config.samples_per_iter / dt,
+                updates_per_s=length * config.updates_per_iter / dt,
+            )
+            if done.due(config.eval_every):
+                last_eval = jax.device_get(evaluate(state.sac.actor_params))
+                key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
+                last_ctrl = np.asarray(controllability(state, key))
+                record.update(eval_summary(last_eval, last_ctrl, names))
+            if logger is not None:
+                logger.log(record, done_iters=it - start_iter,
+                           total_iters=config.iterations - start_iter)  # fmt: skip
+            elif progress:
+                print(f"iter {it}/{config.iterations} samples {record['samples']} "
+                      f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
+            if ckpt is not None and done.due(config.checkpoint_every):
+                driver.require_finite((state.sac, state.reach), f"parameters at iteration {it}: "
+                                      f"not checkpointed (the last good checkpoint is step "
+                                      f"{ckpt.latest_step()})")  # fmt: skip
+                ckpt.save(it, state, config.to_json())
+    except BaseException:  # close the run's files before the error propagates
+        if ckpt is not None:
+            ckpt.close()
         if logger is not None:
-            logger.log(record, done_iters=it - start_iter,
-                       total_iters=config.iterations - start_iter)  # fmt: skip
-        elif progress:
-            print(f"iter {it}/{config.iterations} samples {record['samples']} "
-                  f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
-        if ckpt is not None and done.due(config.checkpoint_every):
-            driver.require_finite((state.sac, state.reach), f"parameters at iteration {it}: "
-                                  f"not checkpointed (the last good checkpoint is step "
-                                  f"{ckpt.latest_step()})")  # fmt: skip
-            ckpt.save(it, state, config.to_json())
+            logger.close()
+        raise
     wall = time.perf_counter() - t_start
     if out is not None:
         ckpt.wait()
         ckpt.close()
-        driver.require_finite(state.sac.actor_params, "skill parameters: not exported")
-        export_skill(out / "skill", trainer, state.sac.actor_params)
-        if last_eval is not None:
-            (out / "final_evaluation.json").write_text(json.dumps({
-                "goal_spaces": list(names),
-                "success": np.asarray(last_eval["success"]).tolist(),
-                "final_distance": np.asarray(last_eval["final_distance"]).tolist(),
-                "controllability": np.asarray(last_ctrl).tolist(),
-                "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
-                "stopped_by_time_budget": it < config.iterations,
-            }, indent=1))  # fmt: skip
-        logger.close()
+        try:
+            driver.require_finite(state.sac.actor_params, "skill parameters: not exported")
+            export_skill(out / "skill", trainer, state.sac.actor_params)
+            if last_eval is not None:
+                (out / "final_evaluation.json").write_text(json.dumps({
+                    "goal_spaces": list(names),
+                    "success": np.asarray(last_eval["success"]).tolist(),
+                    "final_distance": np.asarray(last_eval["final_distance"]).tolist(),
+                    "controllability": np.asarray(last_ctrl).tolist(),
+                    "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
+                    "stopped_by_time_budget": it < config.iterations,
+                }, indent=1))  # fmt: skip
+        finally:
+            logger.close()
     return PretrainResult(config, state, last_eval, last_ctrl, out, wall)
 
 
