@@ -109,8 +109,11 @@ class Gaps(TaskEnv):
         self.add_pool(spec, "platform", POOL, mujoco.mjtGeom.mjGEOM_BOX,
                       (c.platform_length[1] / 2, w, PLATFORM_HALF_THICKNESS))  # fmt: skip
 
-    @property
-    def monitor(self):
+    def __init__(self, robot, config):
+        super().__init__(robot, config)
+        self.monitor = self._lava_monitor()  # built, and its geoms checked, when made
+
+    def _lava_monitor(self):
         m, geoms = self.mj_model, self._robot_geoms
         kinds = {mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_SPHERE}
         if not set(m.geom_type[geoms].tolist()) <= {int(k) for k in kinds}:
