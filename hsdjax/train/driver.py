@@ -42,21 +42,22 @@ def chunks(
     iterations: int,
     chunk_iterations: int,
     time_budget_min: float = 0.0,
+    clock: Callable[[], float] = time.perf_counter,
 ) -> Iterator[tuple[Any, ChunkDone]]:
     """Calls `chunk` until `iterations` are done or `time_budget_min` has passed (0: no budget),
     yielding the new state and a `ChunkDone` after each call. The budget is checked after a
     chunk, so the run stops at the first chunk that ends past it (compilation counts)."""
     budget_s = time_budget_min * 60.0
-    t_start = time.perf_counter()
+    t_start = clock()
     it = iteration_of(state)
     while it < iterations:
         length = min(chunk_iterations, iterations - it)
-        t0 = time.perf_counter()
+        t0 = clock()
         state, stats = chunk(state, length)
         stats = jax.device_get(stats)
-        seconds = time.perf_counter() - t0
+        now = clock()
         it = iteration_of(state)
-        out_of_time = bool(budget_s) and time.perf_counter() - t_start >= budget_s
+        seconds, out_of_time = now - t0, bool(budget_s) and now - t_start >= budget_s
         yield state, ChunkDone(it, length, seconds, stats, out_of_time,
                                out_of_time or it >= iterations)  # fmt: skip
         if out_of_time:
