@@ -402,17 +402,12 @@ def train(
                 if out is not None:
                     with open(out / "evaluations.jsonl", "a") as f:
                         f.write(json.dumps(line) + "\n")
-            if logger is not None:
-                logger.log(record, done_iters=it - start_iter,
-                           total_iters=run_cfg.iterations - start_iter)  # fmt: skip
-            elif progress:
-                print(f"iter {it}/{run_cfg.iterations} samples {samples} x {mr.num_runs} runs "
-                      f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
-            if ckpt is not None and done.due(config.checkpoint_every):
-                driver.require_finite(state.agent, f"parameters at iteration {it}: not "
-                                      f"checkpointed (the last good checkpoint is step "
-                                      f"{ckpt.latest_step()})")  # fmt: skip
-                ckpt.save(it, state, config_json)
+            line = (f"iter {it}/{run_cfg.iterations} samples {samples} x {mr.num_runs} runs "
+                    f"{record['env_steps_per_s']:.0f} env steps/s")  # fmt: skip
+            driver.log(logger, record, start=start_iter, total=run_cfg.iterations,
+                       progress=progress, line=line)  # fmt: skip
+            driver.save_if_due(ckpt, done, config.checkpoint_every, state, state.agent,
+                               config_json)  # fmt: skip
     finally:
         if ckpt is not None:
             ckpt.close()

@@ -3,7 +3,8 @@
 A training run is a sequence of compiled calls (`chunk(state, length) -> (state, stats)`, each
 `length` iterations inside one `lax.scan`); between them, and only there, Python logs,
 evaluates and checkpoints. `chunks` runs that sequence and says after each call what is due;
-`require_finite` guards checkpoints and exported skills against non-finite parameters.
+`log`, `save_if_due` and `require_finite` are the per-chunk steps both loops share (a NaN never
+reaches a checkpoint or an exported skill).
 """
 
 from __future__ import annotations
@@ -64,6 +65,25 @@ def chunks(
             return
 
 
+def log(logger, record: dict, *, start: int, total: int, progress: bool, line: str) -> None:
+    """One chunk's record to the run's logger (JSONL, TensorBoard, progress line), or without
+    one (no output folder), `line` printed if `progress`."""
+    if logger is not None:
+        logger.log(record, done_iters=record["iteration"] - start, total_iters=total - start)
+    elif progress:
+        print(line, flush=True)
+
+
+def save_if_due(ckpt, done: ChunkDone, every: int, state: Any, params: Any, config: dict) -> None:
+    """Checkpoints `state` if a period of `every` iterations ends in this chunk (or it is the
+    last), after checking that `params` are finite: a NaN never replaces a good checkpoint."""
+    if ckpt is None or not done.due(every):
+        return
+    require_finite(params, f"parameters at iteration {done.iteration}: not checkpointed "
+                           f"(the last good checkpoint is step {ckpt.latest_step()})")  # fmt: skip
+    ckpt.save(done.iteration, state, config)
+
+
 def require_finite(tree: Any, what: str) -> None:
     """Raises FloatingPointError("non-finite " + what) if a floating leaf of `tree` is not
     finite (one device reduction per leaf; called only before a checkpoint or an export)."""
@@ -72,4 +92,4 @@ def require_finite(tree: Any, what: str) -> None:
         raise FloatingPointError(f"non-finite {what}")
 
 
-__all__ = ["ChunkDone", "chunks", "require_finite"]
+__all__ = ["ChunkDone", "chunks", "log", "require_finite", "save_if_due"]

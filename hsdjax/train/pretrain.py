@@ -655,17 +655,12 @@ def pretrain(
                 key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
                 last_ctrl = np.asarray(controllability(state, key))
                 record.update(eval_summary(last_eval, last_ctrl, names))
-            if logger is not None:
-                logger.log(record, done_iters=it - start_iter,
-                           total_iters=config.iterations - start_iter)  # fmt: skip
-            elif progress:
-                print(f"iter {it}/{config.iterations} samples {record['samples']} "
-                      f"{record['env_steps_per_s']:.0f} env steps/s", flush=True)  # fmt: skip
-            if ckpt is not None and done.due(config.checkpoint_every):
-                driver.require_finite((state.sac, state.reach), f"parameters at iteration {it}: "
-                                      f"not checkpointed (the last good checkpoint is step "
-                                      f"{ckpt.latest_step()})")  # fmt: skip
-                ckpt.save(it, state, config.to_json())
+            line = (f"iter {it}/{config.iterations} samples {record['samples']} "
+                    f"{record['env_steps_per_s']:.0f} env steps/s")  # fmt: skip
+            driver.log(logger, record, start=start_iter, total=config.iterations,
+                       progress=progress, line=line)  # fmt: skip
+            driver.save_if_due(ckpt, done, config.checkpoint_every, state,
+                               (state.sac, state.reach), config.to_json())  # fmt: skip
     except BaseException:  # close the run's files before the error propagates
         if ckpt is not None:
             ckpt.close()
