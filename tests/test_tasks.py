@@ -355,7 +355,6 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
         out_a.append(step(free, course, s))
         s = dict(out_a[-1][0])
     (qa, va, active_a), (qc, vc, active_c) = stacked(out_a), stacked(out_c)
-    active_a = np.asarray(active_a)
     assert mjx.make_data(free, impl="jax")._impl.ncon > 3 * cap  # the cap matters here
     on_steps = np.isfinite(active_a).sum(-1)
     assert 0 < on_steps.max() < cap  # contacts happen, within the cap
