@@ -6,7 +6,9 @@
 # TRAIN_MIN (default 12) is each run's wall-clock budget, compilation included; a stopped run
 # continues with `hsdjax train ... --resume`. Skills come from SKILLS=DIR if given, else from a
 # PRETRAIN_PRESET (default fast) run of PRETRAIN_MIN (default 5) minutes. TRAIN_PRESET (default
-# parallel) and TASKS can be changed, e.g. PRETRAIN_PRESET=smoke TRAIN_PRESET=smoke on a CPU.
+# parallel) and TASKS can be changed, e.g. PRETRAIN_PRESET=smoke TRAIN_PRESET=smoke on a CPU, and
+# TRAIN_ARGS is added to every `hsdjax train`, e.g. TRAIN_ARGS="--eval-every 250" for runs too
+# short to reach the preset's first evaluation.
 set -u
 hsdjax=${HSDJAX:-"python3 -m hsdjax.cli"}  # the GPU image runs from a checkout, not installed
 out=${1:?usage: gpu_walker_short_study.sh OUT_DIR [TRAIN_MIN]}
@@ -32,7 +34,7 @@ for task in $tasks; do
     skill=(); [ "$method" = hsd3 ] && skill=(--skills "$skills")
     $hsdjax train --robot walker --task "$task" --method "$method" "${skill[@]}" --seeds 3 \
       --preset "${TRAIN_PRESET:-parallel}" --time-budget-min "$train_min" --out "$run" \
-      "${resume[@]}" > "$out/$task-$method.log" 2>&1 &
+      ${TRAIN_ARGS:-} "${resume[@]}" > "$out/$task-$method.log" 2>&1 &
     pids+=($!)
   done
 done
