@@ -4,7 +4,8 @@
 # their compilations overlap on the host's cores and their kernels share the GPU), then the report.
 #   setsid bash experiments/gpu_walker_short_study.sh OUT_DIR [TRAIN_MIN] > OUT_DIR.log 2>&1 &
 # TRAIN_MIN (default 12) is each run's wall-clock budget, compilation included; a stopped run
-# continues with `hsdjax train ... --resume`. Skills come from SKILLS=DIR if given, else from a
+# continues with `hsdjax train ... --resume`. Skills come from SKILLS=DIR if given (the committed
+# CPU skill: SKILLS=docs/results/walker_cpu_skill, no pre-training call needed), else from a
 # PRETRAIN_PRESET (default fast) run of PRETRAIN_MIN (default 5) minutes. TRAIN_PRESET (default
 # parallel) and TASKS can be changed, e.g. PRETRAIN_PRESET=smoke TRAIN_PRESET=smoke on a CPU, and
 # TRAIN_ARGS is added to every `hsdjax train`, e.g. TRAIN_ARGS="--eval-every 250" for runs too
