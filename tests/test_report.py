@@ -174,6 +174,24 @@ def test_table_bold_best_dash_missing_and_row_order(tmp_path):
     assert "ddof=0" in text and "std across seeds" in text
 
 
+def test_cells_name_their_samples_where_a_task_ended_unevenly(tmp_path):
+    # Time budgets stopped HSD-3 at 2k samples and SAC at 300k on hurdles; limbo ended evenly.
+    write_run(tmp_path / "h", "hsd3", seeds(0, 1), [(1000, [1.0, 3.0]), (2000, [2.0, 4.0])])
+    write_run(tmp_path / "s", "sac", seeds(0, 1), [(2000, [5.0, 5.0]), (300_000, [9.0, 11.0])])
+    write_run(tmp_path / "l", "sac", seeds(0), [(1000, [1.0])], task="limbo")
+    write_run(tmp_path / "m", "hsd3", seeds(0), [(1000, [2.0])], task="limbo")
+    out = tmp_path / "out"
+    report(tmp_path, out, plot=False)
+    rows = table_rows(out)
+    assert rows["HSD-3"] == ["3.00 ± 1.00 (2) at 2k", "**2.00 ± 0.00 (1)**"]
+    assert rows["SAC"] == ["**10.0 ± 1.0 (2)** at 300k", "1.00 ± 0.00 (1)"]
+    assert "`--at-samples`" in (out / "table.md").read_text()
+    # At one sample count the finals are comparable again and the cells say nothing more.
+    report(tmp_path, out, plot=False, at_samples=2000)
+    assert table_rows(out)["SAC"][0] == "**5.00 ± 0.00 (2)**"
+    assert "`--at-samples`" not in (out / "table.md").read_text()
+
+
 def test_errors(tmp_path):
     write_run(tmp_path / "ok", "hsd3", seeds(0), [(1000, [1.0])])
     with pytest.raises(ValueError, match=r"'bogus'.*'return'.*'score'"):

@@ -131,14 +131,15 @@ def _fmt_samples(x: float) -> str:
     return f"{x:g}"
 
 
-def _cell(s: dict, bold: bool = False) -> str:
+def _cell(s: dict, bold: bool = False, with_samples: bool = False) -> str:
     m, sd = s["final_mean"], s["final_std"]
+    at = f" at {_fmt_samples(s['samples'])}" if with_samples else ""
     if m is None:
-        return f"nan ({s['n']})"  # never bold: NaN is no best
+        return f"nan ({s['n']}){at}"  # never bold: NaN is no best
     # three significant digits of the mean, the std to the same decimal place
     d = 3 if m == 0 else min(3, max(0, 2 - math.floor(math.log10(abs(m)))))
     text = f"{m:.{d}f} ± {sd:.{d}f} ({s['n']})"
-    return f"**{text}**" if bold else text
+    return (f"**{text}**" if bold else text) + at
 
 
 def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) -> str:
@@ -148,6 +149,7 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         else f"at ~{_fmt_samples(at_samples)} samples (the nearest evaluation)"
     )
     out = [f"Mean evaluation {metric}, {when}; mean ± std across seeds (n seeds).", ""]
+    any_uneven = False
     for robot, tasks in results.items():
         out += [
             f"## {robot}",
@@ -156,9 +158,15 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
             "|---" * (len(tasks) + 1) + "|",
         ]
         best = {t: min(map(_rank, by_m.values())) for t, by_m in tasks.items()}
+        # Runs stopped by a time budget end at different samples: then their finals are not
+        # comparable, and each cell of that task says where it was taken.
+        uneven = {t: len({s["samples"] for s in by_m.values()}) > 1 for t, by_m in tasks.items()}
+        any_uneven = any_uneven or any(uneven.values())
         for m in (m for m in METHODS if any(m in by_m for by_m in tasks.values())):
             cells = [
-                "–" if (s := by_m.get(m)) is None else _cell(s, _rank(s) == best[t] < math.inf)
+                "–"
+                if (s := by_m.get(m)) is None
+                else _cell(s, _rank(s) == best[t] < math.inf, uneven[t])
                 for t, by_m in tasks.items()
             ]
             out.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
@@ -176,6 +184,11 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         "std: population standard deviation (ddof=0) across seeds; n: number of seeds. "
         "SD*: the goal space with the best final mean in its sweep (bold there)."
     )
+    if any_uneven:
+        out.append(
+            '\n"at N": the environment samples of that evaluation, given where a task\'s '
+            "methods ended at different samples (compare them at one with `--at-samples`)."
+        )
     return "\n".join(out) + "\n"
 
 
