@@ -9,17 +9,45 @@ task).
 """
 
 import os
+import subprocess
+import sys
 
 import pytest
 
-# Compile time, not run time, dominates the suite: XLA's cheaper CPU code generation roughly
-# halves the compile of an MJX program. Set HSDJAX_TEST_FULL_OPT=1 to test optimized code.
-# (conftest.py is imported before any test module, so before JAX reads XLA_FLAGS.)
-if not os.environ.get("HSDJAX_TEST_FULL_OPT"):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    ).strip()
+# Compile time, not run time, dominates the suite. Cheaper XLA CPU code generation roughly halves
+# the compile of an MJX program, and the older (non-MLIR) fusion emitter halves it again (the
+# suite: about 850 s -> 500 s on 2 cores). Set HSDJAX_TEST_FULL_OPT=1 to test the default code.
+# XLA aborts the process on a flag it does not know, and newer XLA releases drop flags, so each
+# one is first tried in a subprocess; the choice is passed on to pytest-xdist's workers (and to
+# tests' own subprocesses) through the environment. conftest.py is imported before any test
+# module, so before JAX reads XLA_FLAGS.
+CHEAP_COMPILE_FLAGS = (
+    "--xla_backend_optimization_level=0",
+    "--xla_llvm_disable_expensive_passes=true",
+    "--xla_cpu_use_fusion_emitters=false",
+)
+_PROBED = "HSDJAX_TEST_XLA_FLAGS_PROBED"
+
+
+def _xla_accepts(flags: str) -> bool:
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
+    try:
+        return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                              timeout=120).returncode == 0  # fmt: skip
+    except subprocess.TimeoutExpired:
+        return False
+
+
+if not os.environ.get("HSDJAX_TEST_FULL_OPT") and not os.environ.get(_PROBED):
+    flags = " ".join((os.environ.get("XLA_FLAGS", ""), *CHEAP_COMPILE_FLAGS)).strip()
+    if not _xla_accepts(flags):  # one probe when all are known, else one per flag
+        flags = os.environ.get("XLA_FLAGS", "")
+        for flag in CHEAP_COMPILE_FLAGS:
+            if _xla_accepts(f"{flags} {flag}".strip()):
+                flags = f"{flags} {flag}".strip()
+    os.environ["XLA_FLAGS"] = flags
+    os.environ[_PROBED] = "1"
 
 
 # Modules in the order their groups start, longest group first (about 150, 120, 105, 90, 85, 40,

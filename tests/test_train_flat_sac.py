@@ -254,7 +254,9 @@ def test_evaluation_uses_the_fixed_seeds(multi):
     np.testing.assert_array_equal(trainer.eval_keys(50)[:e], keys)
     expected = trainer.reset_call(keys)  # the reset compiled for the training envs (same shape)
     for a, b in zip(jax.tree.leaves(mr._eval_states), jax.tree.leaves(expected), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        # Two compiled programs may fuse (so round) differently, and the constraint solver's
+        # outputs (accelerations, forces) amplify that: equal up to float32 solver tolerance.
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
 def test_evaluation_ignores_shaping(multi):
