@@ -12,11 +12,12 @@ by row), then take T steps. Every scenario below is a row of that one batch:
   row 5: untouched reset                                               -> observations vs course
   row 7 (most tasks): two steps before the time limit                 -> done, not terminal
 
-CI time: of the Humanoid's task programs (50-70 s of compilation each on a CPU) only Hurdles runs
-by default; the other six run with HSDJAX_TEST_ALL_TASKS=1. Their task code is shared with the
-Walker's, which runs always, and with the Humanoid's Hurdles (the obstacle line, the corridor
-walls); what is the Humanoid's own (PoleBalance's ball joint, GoalWall's ball free in 3D) is
-tested only there. Their Humanoid course ranges are checked in `test_course_randomization`.
+CI time: of the Humanoid's task programs (about 30 s of compilation each on a CPU) Hurdles,
+GoalWall and PoleBalance run by default; the other four run with HSDJAX_TEST_ALL_TASKS=1. Their
+task code is shared with the Walker's, which runs always, and with the Humanoid's Hurdles (the
+obstacle line, the corridor walls); what is the Humanoid's own (PoleBalance's ball joint,
+GoalWall's ball free in 3D) always runs. Their Humanoid course ranges are checked in
+`test_course_randomization`.
 
 Obstacle scenarios lift the robot 0.3 m and make the course harmless (low hurdles, high bars)
 so that no contact interferes with the scripted motion. Expected values come from the appendix
@@ -41,7 +42,7 @@ B, T = 8, 3
 
 
 ALL_TASKS = bool(os.environ.get("HSDJAX_TEST_ALL_TASKS"))
-OPT_IN = {("humanoid", t) for t in envs.BENCHMARK_TASKS if t != "hurdles"}
+OPT_IN = {("humanoid", t) for t in ("limbo", "hurdles_limbo", "stairs", "gaps")}
 
 
 def _marks(robot, task):
