@@ -40,6 +40,7 @@ def bench(args, seeds: int, skill: str) -> dict:
     config = downstream.make_config(
         args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=seeds,
         skill=None if args.method == "sac" else skill, warmup_samples=0,
+        matmul_dtype=args.matmul_dtype,
     )  # fmt: skip
     mr = downstream.make_multirun(config)
     t0 = time.perf_counter()
@@ -58,7 +59,8 @@ def bench(args, seeds: int, skill: str) -> dict:
         "robot": args.robot, "task": args.task, "method": args.method, "preset": args.preset,
         "seeds": seeds, "num_envs_per_seed": run.num_envs,
         "samples_per_iter": run.samples_per_iter, "updates_per_iter": run.updates_per_iter,
-        "batch_size": run.batch_size, "iterations_timed": args.iterations,
+        "batch_size": run.batch_size, "matmul_dtype": run.matmul_dtype,
+        "iterations_timed": args.iterations,
         "compile_and_first_chunk_s": round(first, 1),
         "samples_per_s_total": round(per_seed * seeds),
         "samples_per_s_per_seed": round(per_seed),
@@ -68,7 +70,7 @@ def bench(args, seeds: int, skill: str) -> dict:
         "peak_device_bytes": mem.get("peak_bytes_in_use"),
         "losses_finite": all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(stats)),
     }  # fmt: skip
-    print(f"{seeds} seeds: {row['samples_per_s_total']:,} samples/s "
+    print(f"{seeds} seeds ({run.matmul_dtype}): {row['samples_per_s_total']:,} samples/s "
           f"({row['samples_per_s_per_seed']:,} per seed), {args.budget:,} samples per seed in "
           f"{row['projected_hours_for_budget']} h", flush=True)  # fmt: skip
     return row
@@ -84,6 +86,12 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 3, 9] if gpu else [1, 2])
     p.add_argument("--iterations", type=int, default=100 if gpu else 2)
     p.add_argument("--budget", type=int, default=5_000_000)
+    p.add_argument(
+        "--matmul-dtype",
+        default="float32",
+        choices=["float32", "bfloat16"],
+        help="the high level's matmuls (float32: TF32 on recent GPUs, JAX's default)",
+    )
     p.add_argument("--skill", default=None, help="an exported skill (default: a fresh one)")
     p.add_argument("--skill-hidden", type=int, default=1024 if gpu else 32)
     p.add_argument("--out", default=None)
