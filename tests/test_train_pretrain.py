@@ -35,10 +35,10 @@ NUM_SPACES = 31
 pytestmark = pytest.mark.usefixtures("compilation_cache")
 
 
-def _run(config, out_dir, resume=False):
+def _run(config, out_dir, resume=False, trainer=None):
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        result = pretrain(config, out_dir=out_dir, resume=resume, progress=True)
+        result = pretrain(config, out_dir=out_dir, resume=resume, progress=True, trainer=trainer)
     return result, buf.getvalue()
 
 
@@ -57,17 +57,19 @@ def smoke(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def resumed(tmp_path_factory):
+def resumed(tmp_path_factory, smoke):
     """Run B: the smoke preset stopped after 3 iterations by a time budget of ~0 (the first
-    chunk exceeds it), then resumed up to 6 without one."""
+    chunk exceeds it), then resumed up to 6 without one. Both reuse run A's compiled programs
+    (its trainer), as a resume in the same process would."""
     out = tmp_path_factory.mktemp("resumed")
-    first, _ = _run(preset("walker", "smoke", time_budget_min=1e-9), out)
+    trainer = smoke[0].trainer
+    first, _ = _run(preset("walker", "smoke", time_budget_min=1e-9), out, trainer=trainer)
     first_final = json.loads((out / "final_evaluation.json").read_text())
     first_skill = (out / "skill" / "skill.json").exists()
     ckpt = Checkpointer(out / "checkpoints")
     assert ckpt.latest_step() == 3
     ckpt.close()
-    second, printed = _run(preset("walker", "smoke"), out, resume=True)
+    second, printed = _run(preset("walker", "smoke"), out, resume=True, trainer=trainer)
     return first, second, printed, out, first_final, first_skill
 
 
@@ -254,7 +256,7 @@ def test_resume_refuses_other_config(resumed, monkeypatch):
         pretrain(preset("walker", "smoke", batch_size=16), out_dir=out, resume=True)
 
 
-def test_non_finite_parameters_are_not_checkpointed_or_exported(tmp_path, monkeypatch):
+def test_non_finite_parameters_are_not_checkpointed_or_exported(smoke, tmp_path, monkeypatch):
     # Poison the parameters the driver hands back (host side: nothing compiles again).
     chunks = driver.chunks
 
@@ -265,9 +267,16 @@ def test_non_finite_parameters_are_not_checkpointed_or_exported(tmp_path, monkey
 
     monkeypatch.setattr(driver, "chunks", poisoned)
     with pytest.raises(FloatingPointError, match="non-finite parameters at iteration 3"):
-        _run(preset("walker", "smoke"), tmp_path)
+        _run(preset("walker", "smoke"), tmp_path, trainer=smoke[0].trainer)
     assert Checkpointer(tmp_path / "checkpoints").latest_step() is None
     assert not (tmp_path / "skill" / "skill.json").exists()
+
+
+def test_trainer_of_another_configuration_is_refused(smoke, tmp_path):
+    with pytest.raises(ValueError, match=r"another configuration \(fields \['batch_size'\]\)"):
+        pretrain(preset("walker", "smoke", batch_size=16), out_dir=tmp_path,
+                 trainer=smoke[0].trainer)  # fmt: skip
+    assert not (tmp_path / "checkpoints").exists()  # refused before anything ran
 
 
 def test_resume_without_checkpoint_raises(tmp_path, monkeypatch):

@@ -14,6 +14,7 @@ deterministic evaluation giving success rate and final distance per goal space.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -254,6 +255,24 @@ class Pretrainer:
     @property
     def num_devices(self) -> int:
         return self.mesh.size
+
+    # Jitted once per trainer: `pretrain(..., trainer=result.trainer)` (resuming, or another run
+    # of the same configuration in this process) reuses the traced programs.
+    @functools.cached_property
+    def init_jit(self):
+        return jax.jit(self.init)
+
+    @functools.cached_property
+    def chunk_jit(self):
+        return jax.jit(self.chunk, static_argnums=1, donate_argnums=0)
+
+    @functools.cached_property
+    def evaluate_jit(self):
+        return jax.jit(self.evaluate)
+
+    @functools.cached_property
+    def controllability_jit(self):
+        return jax.jit(self.controllability)
 
     @property
     def local_envs(self) -> int:
@@ -589,6 +608,13 @@ def make_pretrain(config: SkillPretrainConfig, devices=None) -> Pretrainer:
 # The driver
 
 
+# The driver's own fields: they do not enter the compiled programs, so runs that differ only in
+# them can share one trainer (`pretrain(..., trainer=...)`).
+DRIVER_FIELDS = (
+    "iterations", "chunk_iterations", "eval_every", "checkpoint_every", "time_budget_min", "seed",
+)  # fmt: skip
+
+
 @dataclasses.dataclass
 class PretrainResult:
     config: SkillPretrainConfig
@@ -597,6 +623,7 @@ class PretrainResult:
     controllability: np.ndarray
     out_dir: Path | None
     wall_clock_s: float
+    trainer: Pretrainer  # its compiled programs, for another run of the same configuration
 
 
 def pretrain(
@@ -604,17 +631,32 @@ def pretrain(
     out_dir: str | Path | None = None,
     resume: bool = False,
     progress: bool = True,
+    trainer: Pretrainer | None = None,
 ) -> PretrainResult:
-    """Runs pre-training; with `out_dir`, writes metrics, checkpoints and the exported skill."""
+    """Runs pre-training; with `out_dir`, writes metrics, checkpoints and the exported skill.
+
+    `trainer`: the `result.trainer` of an earlier call whose configuration differs at most in
+    `DRIVER_FIELDS` (e.g. resuming in the same process), to reuse its compiled programs instead
+    of tracing them again.
+    """
     from hsdjax.train import logging as run_logging
     from hsdjax.train.checkpoint import Checkpointer, config_changes, export_skill
 
-    trainer = make_pretrain(config)
+    if trainer is None:
+        trainer = make_pretrain(config)
+    else:
+        same_driver = {name: getattr(config, name) for name in DRIVER_FIELDS}
+        if dataclasses.replace(trainer.config, **same_driver) != config:
+            changed = [f.name for f in dataclasses.fields(config)
+                       if getattr(config, f.name) != getattr(trainer.config, f.name)
+                       and f.name not in DRIVER_FIELDS]  # fmt: skip
+            raise ValueError(f"trainer was built for another configuration (fields {changed}); "
+                             f"only {', '.join(DRIVER_FIELDS)} may differ")  # fmt: skip
     out = Path(out_dir) if out_dir is not None else None
     ckpt = Checkpointer(out / "checkpoints") if out is not None else None
     # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
     # operation separately, which takes longer than the whole program.
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(config.seed))
+    state = trainer.init_jit(jax.random.PRNGKey(config.seed))
     if resume:
         if ckpt is None or ckpt.latest_step() is None:
             raise ValueError(f"--resume: no checkpoint found under {out}")
@@ -629,9 +671,8 @@ def pretrain(
     state = jax.device_put(state, trainer.shardings(state))
     logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
 
-    chunk = jax.jit(trainer.chunk, static_argnums=1, donate_argnums=0)
-    evaluate = jax.jit(trainer.evaluate)
-    controllability = jax.jit(trainer.controllability)
+    chunk, evaluate = trainer.chunk_jit, trainer.evaluate_jit
+    controllability = trainer.controllability_jit
     names = gs.subset_names(trainer.env.goal_space)
 
     t_start, last_eval, last_ctrl = time.perf_counter(), None, None
@@ -685,7 +726,7 @@ def pretrain(
                 }, indent=1))  # fmt: skip
         finally:
             logger.close()
-    return PretrainResult(config, state, last_eval, last_ctrl, out, wall)
+    return PretrainResult(config, state, last_eval, last_ctrl, out, wall, trainer)
 
 
 def eval_summary(evaluation: dict, ctrl: np.ndarray, names) -> dict[str, float]:
