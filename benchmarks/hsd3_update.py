@@ -1,7 +1,9 @@
 """Cost of one HSD-3 high-level update (Walker sizes): updates/s and XLA's FLOP count.
 
-    python benchmarks/hsd3_update.py                     # GPU: batch 256, float32 and bfloat16
+    python benchmarks/hsd3_update.py                     # GPU: batch 256, float32 and bfloat16,
+                                                         # 1 and 9 vmapped runs
     python benchmarks/hsd3_update.py --updates 4         # CPU
+    python benchmarks/hsd3_update.py --seeds 9 --variants factorized   # the 2-hour target's case
 
 Each update evaluates the twin critic for all 31 goal spaces of every batch row twice (the
 target's soft value at s' and the actor loss at s, the exact expectation over F). Two ways of
@@ -15,7 +17,10 @@ doing that are compared on the same parameters and batch:
 
 The FLOPs are XLA's own count for one compiled ``update`` (device-independent); the time is the
 median of ``--repeats`` calls of a compiled ``scan_update`` of ``--updates`` updates. A bfloat16
-row uses ``matmul_dtype`` for every matmul (parameters and accumulation stay float32).
+row uses ``matmul_dtype`` for every matmul (parameters and accumulation stay float32). With
+``--seeds 9`` the 9 runs' updates are vmapped into one program, as ``hsdjax train --seeds 9`` runs
+them: the issue's target (9 runs x 5M samples in 2 hours, one update per sample) needs about
+700 updates/s per run there, before any environment step.
 """
 
 from __future__ import annotations
@@ -76,15 +81,23 @@ def flops_of(compiled) -> float | None:
     return (cost or {}).get("flops")
 
 
-def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int) -> dict:
+def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int, seeds: int) -> dict:
     config = hsd3.HSD3Config(matmul_dtype=matmul_dtype)
     base = hsd3.make_hsd3(OBS_SIZE, walker_goal_space(), config)
     agent = base if variant == "factorized" else DirectHSD3(**vars(base))
     state = jax.jit(agent.init)(jax.random.key(0))
     batches = random_batches(jax.random.key(1), updates, batch, *agent.masks.shape)
     key = jax.random.key(2)
+    scan_update = agent.scan_update
+    if seeds > 1:  # independent runs vmapped into one program, as `--seeds` trains them
+        state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(0), seeds))
+        batches = jax.vmap(random_batches, in_axes=(0, None, None, None, None))(
+            jax.random.split(jax.random.key(1), seeds), updates, batch, *agent.masks.shape
+        )
+        key = jax.random.split(key, seeds)
+        scan_update = jax.vmap(agent.scan_update)
     t0 = time.perf_counter()
-    compiled = jax.jit(agent.scan_update).lower(state, batches, key).compile()
+    compiled = jax.jit(scan_update).lower(state, batches, key).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(state, batches, key))
     runs = []
@@ -93,19 +106,26 @@ def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int) ->
         jax.block_until_ready(compiled(state, batches, key))
         runs.append(time.perf_counter() - t0)
     run_s = sorted(runs)[len(runs) // 2]
-    # XLA counts a scan's body once, whatever its length: count one update instead.
+    # XLA counts a scan's body once, whatever its length: count one update (of one run) instead.
+    if seeds > 1:
+        state, batches, key = jax.tree.map(lambda x: x[0], (state, batches, key))
     one = jax.tree.map(lambda x: x[0], batches)
     flops = flops_of(jax.jit(agent.update).lower(state, one, key).compile())
+    per_seed = updates / run_s
     return {
         "variant": variant,
         "obs_size": OBS_SIZE,
         "goal_spaces": agent.num_subsets,
         "matmul_dtype": "float32" if matmul_dtype is None else jnp.dtype(matmul_dtype).name,
         "batch_size": batch,
+        "seeds": seeds,
         "updates_timed": updates,
         "compile_s": round(compile_s, 1),
-        "updates_per_s": round(updates / run_s, 1),
+        "updates_per_s": round(per_seed, 1),  # per run; all `seeds` runs update at this rate
+        "updates_per_s_all_seeds": round(per_seed * seeds, 1),
         "ms_per_update": round(1e3 * run_s / updates, 3),
+        # Walker HSD-3 updates once per sample: 5M samples per run are 5M updates per run.
+        "hours_for_5M_updates_per_seed": round(5e6 / per_seed / 3600, 2),
         "gflop_per_update": None if flops is None else round(flops / 1e9, 2),
     }
 
@@ -118,18 +138,23 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"] if gpu else ["float32"],
                    choices=["float32", "bfloat16"])  # fmt: skip
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 9] if gpu else [1],
+                   help="runs vmapped into one program (a row per value)")  # fmt: skip
+    p.add_argument("--variants", nargs="+", default=["direct", "factorized"],
+                   choices=["direct", "factorized"])  # fmt: skip
     p.add_argument("--out", default=None)
     p.add_argument("--name", default=None)
     args = p.parse_args(argv)
     rows = []
     facts = device_facts()
-    for dtype in args.dtypes:
-        for variant in ("direct", "factorized"):
-            row = bench(variant, None if dtype == "float32" else jnp.bfloat16, args.batch,
-                        args.updates, args.repeats)  # fmt: skip
-            print(row, flush=True)
-            rows.append(row)
-            write_rows("hsd3_update", facts, rows, args)
+    for seeds in args.seeds:
+        for dtype in args.dtypes:
+            for variant in args.variants:
+                row = bench(variant, None if dtype == "float32" else jnp.bfloat16, args.batch,
+                            args.updates, args.repeats, seeds)  # fmt: skip
+                print(row, flush=True)
+                rows.append(row)
+                write_rows("hsd3_update", facts, rows, args)
 
 
 if __name__ == "__main__":
