@@ -85,16 +85,17 @@ def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int, se
     config = hsd3.HSD3Config(matmul_dtype=matmul_dtype)
     base = hsd3.make_hsd3(OBS_SIZE, walker_goal_space(), config)
     agent = base if variant == "factorized" else DirectHSD3(**vars(base))
-    state = jax.jit(agent.init)(jax.random.key(0))
-    batches = random_batches(jax.random.key(1), updates, batch, *agent.masks.shape)
-    key = jax.random.key(2)
-    scan_update = agent.scan_update
-    if seeds > 1:  # independent runs vmapped into one program, as `--seeds` trains them
+    if seeds == 1:
+        state = jax.jit(agent.init)(jax.random.key(0))
+        batches = random_batches(jax.random.key(1), updates, batch, *agent.masks.shape)
+        key = jax.random.key(2)
+        scan_update = agent.scan_update
+    else:  # independent runs vmapped into one program, as `--seeds` trains them
         state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(0), seeds))
         batches = jax.vmap(random_batches, in_axes=(0, None, None, None, None))(
             jax.random.split(jax.random.key(1), seeds), updates, batch, *agent.masks.shape
         )
-        key = jax.random.split(key, seeds)
+        key = jax.random.split(jax.random.key(2), seeds)
         scan_update = jax.vmap(agent.scan_update)
     t0 = time.perf_counter()
     compiled = jax.jit(scan_update).lower(state, batches, key).compile()

@@ -644,14 +644,9 @@ def pretrain(
 
     if trainer is None:
         trainer = make_pretrain(config)
-    else:
-        same_driver = {name: getattr(config, name) for name in DRIVER_FIELDS}
-        if dataclasses.replace(trainer.config, **same_driver) != config:
-            changed = [f.name for f in dataclasses.fields(config)
-                       if getattr(config, f.name) != getattr(trainer.config, f.name)
-                       and f.name not in DRIVER_FIELDS]  # fmt: skip
-            raise ValueError(f"trainer was built for another configuration (fields {changed}); "
-                             f"only {', '.join(DRIVER_FIELDS)} may differ")  # fmt: skip
+    elif diff := config_changes(trainer.config.to_json(), config.to_json(), DRIVER_FIELDS):
+        raise ValueError(f"trainer was built for another configuration (fields {diff}); "
+                         f"only {', '.join(DRIVER_FIELDS)} may differ")  # fmt: skip
     out = Path(out_dir) if out_dir is not None else None
     ckpt = Checkpointer(out / "checkpoints") if out is not None else None
     # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
