@@ -6,14 +6,16 @@
     python benchmarks/hsd3_update.py --seeds 9 --variants factorized   # the 2-hour target's case
 
 Each update evaluates the twin critic for all 31 goal spaces of every batch row twice (the
-target's soft value at s' and the actor loss at s, the exact expectation over F). Two ways of
+target's soft value at s' and the actor loss at s, the exact expectation over F). Ways of
 doing that are compared on the same parameters and batch:
 
 - ``direct``: the critic module on B x N explicit inputs concat[obs, one_hot(F) (x) g, one_hot(F),
   time], as the critic is written;
 - ``factorized``: ``hsd3.all_subsets_q`` (what ``HSD3`` uses), which splits every layer's input
   kernel so the observation term is computed once per state and each goal space's action features
-  cost only their nonzero entries.
+  cost only their nonzero entries;
+- ``factorized_f32_hidden``: the same, but with its hidden activations kept in float32 under a
+  bfloat16 matmul dtype (``factorized`` stores them in bfloat16 then): the cost of that traffic.
 
 The FLOPs are XLA's own count for one compiled ``update`` (device-independent); the time is the
 median of ``--repeats`` calls of a compiled ``scan_update`` of ``--updates`` updates. A bfloat16
@@ -59,6 +61,27 @@ class DirectHSD3(hsd3.HSD3):
         return logits, goals, log_prob_c, q
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class Float32HiddenHSD3(hsd3.HSD3):
+    """HSD-3 whose all-goal-spaces pass keeps its hidden activations in float32 whatever the
+    matmul dtype (what ``all_subsets_q`` did before it stored them in a bfloat16 matmul dtype)."""
+
+    def _all_subsets(self, policy_params, critic_params, obs, key, state):
+        logits = self.task_logits(policy_params, obs, state.allowed, state.uniform)
+        mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
+        goals, log_prob_c = hsd3.sample_subgoals(key, mean, log_std, self.masks)
+        time = jnp.zeros(goals.shape[:-1], jnp.float32)
+        q = hsd3.all_subsets_q(self.critic, critic_params, obs, goals, time, False)
+        return logits, goals, log_prob_c, q
+
+
+VARIANTS = {
+    "direct": DirectHSD3,
+    "factorized": hsd3.HSD3,
+    "factorized_f32_hidden": Float32HiddenHSD3,
+}
+
+
 def random_batches(key, updates: int, batch: int, n_subsets: int, goal_dim: int):
     ks = jax.random.split(key, 7)
     shape = (updates, batch)
@@ -84,7 +107,7 @@ def flops_of(compiled) -> float | None:
 def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int, seeds: int) -> dict:
     config = hsd3.HSD3Config(matmul_dtype=matmul_dtype)
     base = hsd3.make_hsd3(OBS_SIZE, walker_goal_space(), config)
-    agent = base if variant == "factorized" else DirectHSD3(**vars(base))
+    agent = VARIANTS[variant](**vars(base))
     if seeds == 1:
         state = jax.jit(agent.init)(jax.random.key(0))
         batches = random_batches(jax.random.key(1), updates, batch, *agent.masks.shape)
@@ -142,7 +165,7 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 9] if gpu else [1],
                    help="runs vmapped into one program (a row per value)")  # fmt: skip
     p.add_argument("--variants", nargs="+", default=["direct", "factorized"],
-                   choices=["direct", "factorized"])  # fmt: skip
+                   choices=list(VARIANTS))  # fmt: skip
     p.add_argument("--out", default=None)
     p.add_argument("--name", default=None)
     args = p.parse_args(argv)

@@ -251,6 +251,35 @@ def test_all_subsets_q_is_the_critic_on_every_goal_space(channels):
     )
 
 
+def test_bfloat16_all_subsets_q_matches_the_float32_numbers():
+    n_subsets, goal_dim, b = 5, 3, 4
+    f32 = hsd3.SubsetGoalCritic(16)
+    bf16 = hsd3.SubsetGoalCritic(16, matmul_dtype=jnp.bfloat16)
+    ks = jax.random.split(jax.random.key(4), 5)
+    params = f32.init(
+        ks[0], jnp.zeros((1, OBS)), jnp.zeros((1, n_subsets)), jnp.zeros((1, goal_dim)),
+        jnp.zeros((1,)),
+    )  # fmt: skip
+    leaves, tree = jax.tree.flatten(params)
+    noise = jax.random.split(ks[1], len(leaves))
+    params = jax.tree.unflatten(
+        tree, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
+    )
+    obs = jax.random.normal(ks[2], (b, OBS))
+    goals = jax.random.uniform(ks[3], (b, n_subsets, goal_dim), minval=-1, maxval=1)
+    time = jnp.zeros((b, n_subsets))
+    exact = np.asarray(hsd3.all_subsets_q(f32, params, obs, goals, time))
+    stored = hsd3.all_subsets_q(bf16, params, obs, goals, time)
+    kept = hsd3.all_subsets_q(bf16, params, obs, goals, time, hidden_in_matmul_dtype=False)
+    assert stored.dtype == jnp.float32
+    # Every matmul rounds its inputs to bfloat16 (8 bits of mantissa): close to float32, not equal.
+    scale = np.abs(exact).max()
+    np.testing.assert_allclose(np.asarray(stored), exact, atol=0.05 * scale)
+    assert np.abs(np.asarray(stored) - exact).max() > 0
+    # Storing the activations in bfloat16 changes no forward value: the matmuls round them anyway.
+    np.testing.assert_allclose(np.asarray(stored), np.asarray(kept), rtol=1e-6, atol=1e-6)
+
+
 # ------------------------------------------------------------------------------------------------
 # The agent
 
