@@ -189,7 +189,7 @@ def test_resume_matches_uninterrupted_run(sd_star, tmp_path):
     other = dataclasses.replace(result.config, goal_spaces=("x",))
     with pytest.raises(ValueError, match="different configuration"):
         downstream.train(other, out_dir=killed, resume=True, progress=False)
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match=r"another configuration \(fields \['goal_spaces', "):
         downstream.train(other, out_dir=killed, multirun=result.multirun)
 
 

@@ -344,12 +344,12 @@ def train(
     from hsdjax.train import logging as run_logging
 
     # The driver's own fields do not enter the compiled programs.
-    driver_fields = dict(checkpoint_every=0, time_budget_min=0.0)
+    driver_fields = ("checkpoint_every", "time_budget_min")
     if multirun is not None and (
-        dataclasses.replace(multirun.config, **driver_fields)
-        != dataclasses.replace(config, **driver_fields)
+        diff := config_changes(multirun.config.to_json(), config.to_json(), driver_fields)
     ):
-        raise ValueError("multirun was built for another configuration")
+        raise ValueError(f"multirun was built for another configuration (fields {diff}); "
+                         f"only {', '.join(driver_fields)} may differ")  # fmt: skip
     mr = multirun or make_multirun(config, skill, compiler_options)
     run_cfg = config.run
     out = Path(out_dir) if out_dir is not None else None
