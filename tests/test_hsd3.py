@@ -212,21 +212,27 @@ def _critic_by_numpy(params, obs, onehot, goal, time, channels):
     return np.array(out)
 
 
+def _perturbed_critic_params(critic, key, n_subsets: int, goal_dim: int):
+    """The critic's initial parameters, every one perturbed (the output layer starts at 0) so
+    each one shows in Q."""
+    k_init, k_noise = jax.random.split(key)
+    params = critic.init(
+        k_init, jnp.zeros((1, OBS)), jnp.zeros((1, n_subsets)), jnp.zeros((1, goal_dim)),
+        jnp.zeros((1,)),
+    )  # fmt: skip
+    leaves, tree = jax.tree.flatten(params)
+    noise = jax.random.split(k_noise, len(leaves))
+    return jax.tree.unflatten(
+        tree, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
+    )
+
+
 @pytest.mark.parametrize("channels", [True, False])
 def test_all_subsets_q_is_the_critic_on_every_goal_space(channels):
     n_subsets, goal_dim, b = 4, 3, 3
     critic = hsd3.SubsetGoalCritic(8, channels=channels)
     ks = jax.random.split(jax.random.key(3), 5)
-    params = critic.init(
-        ks[0], jnp.zeros((1, OBS)), jnp.zeros((1, n_subsets)), jnp.zeros((1, goal_dim)),
-        jnp.zeros((1,)),
-    )  # fmt: skip
-    # Perturb every parameter (the output layer starts at 0) so each one shows in Q.
-    leaves, tree = jax.tree.flatten(params)
-    noise = jax.random.split(ks[1], len(leaves))
-    params = jax.tree.unflatten(
-        tree, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
-    )
+    params = _perturbed_critic_params(critic, ks[0], n_subsets, goal_dim)
     obs = np.asarray(jax.random.normal(ks[2], (b, OBS)))
     goals = np.asarray(jax.random.uniform(ks[3], (b, n_subsets, goal_dim), minval=-1, maxval=1))
     time = np.asarray(jax.random.randint(ks[4], (b, n_subsets), 0, 5), np.float32)
@@ -256,15 +262,7 @@ def test_bfloat16_all_subsets_q_matches_the_float32_numbers():
     f32 = hsd3.SubsetGoalCritic(16)
     bf16 = hsd3.SubsetGoalCritic(16, matmul_dtype=jnp.bfloat16)
     ks = jax.random.split(jax.random.key(4), 5)
-    params = f32.init(
-        ks[0], jnp.zeros((1, OBS)), jnp.zeros((1, n_subsets)), jnp.zeros((1, goal_dim)),
-        jnp.zeros((1,)),
-    )  # fmt: skip
-    leaves, tree = jax.tree.flatten(params)
-    noise = jax.random.split(ks[1], len(leaves))
-    params = jax.tree.unflatten(
-        tree, [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise, strict=True)]
-    )
+    params = _perturbed_critic_params(f32, ks[0], n_subsets, goal_dim)
     obs = jax.random.normal(ks[2], (b, OBS))
     goals = jax.random.uniform(ks[3], (b, n_subsets, goal_dim), minval=-1, maxval=1)
     time = jnp.zeros((b, n_subsets))
