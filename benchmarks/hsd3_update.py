@@ -6,16 +6,14 @@
     python benchmarks/hsd3_update.py --seeds 9 --variants factorized   # the 2-hour target's case
 
 Each update evaluates the twin critic for all 31 goal spaces of every batch row twice (the
-target's soft value at s' and the actor loss at s, the exact expectation over F). Ways of
+target's soft value at s' and the actor loss at s, the exact expectation over F). Two ways of
 doing that are compared on the same parameters and batch:
 
 - ``direct``: the critic module on B x N explicit inputs concat[obs, one_hot(F) (x) g, one_hot(F),
   time], as the critic is written;
 - ``factorized``: ``hsd3.all_subsets_q`` (what ``HSD3`` uses), which splits every layer's input
   kernel so the observation term is computed once per state and each goal space's action features
-  cost only their nonzero entries;
-- ``factorized_f32_hidden``: the same, but with its hidden activations kept in float32 under a
-  bfloat16 matmul dtype (``factorized`` stores them in bfloat16 then): the cost of that traffic.
+  cost only their nonzero entries.
 
 The FLOPs are XLA's own count for one compiled ``update`` (device-independent); the time is the
 median of ``--repeats`` calls of a compiled ``scan_update`` of ``--updates`` updates. A bfloat16
@@ -61,25 +59,7 @@ class DirectHSD3(hsd3.HSD3):
         return logits, goals, log_prob_c, q
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Float32HiddenHSD3(hsd3.HSD3):
-    """HSD-3 whose all-goal-spaces pass keeps its hidden activations in float32 whatever the
-    matmul dtype (what ``all_subsets_q`` did before it stored them in a bfloat16 matmul dtype)."""
-
-    def _all_subsets(self, policy_params, critic_params, obs, key, state):
-        logits = self.task_logits(policy_params, obs, state.allowed, state.uniform)
-        mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
-        goals, log_prob_c = hsd3.sample_subgoals(key, mean, log_std, self.masks)
-        time = jnp.zeros(goals.shape[:-1], jnp.float32)
-        q = hsd3.all_subsets_q(self.critic, critic_params, obs, goals, time, False)
-        return logits, goals, log_prob_c, q
-
-
-VARIANTS = {
-    "direct": DirectHSD3,
-    "factorized": hsd3.HSD3,
-    "factorized_f32_hidden": Float32HiddenHSD3,
-}
+VARIANTS = {"direct": DirectHSD3, "factorized": hsd3.HSD3}
 
 
 def random_batches(key, updates: int, batch: int, n_subsets: int, goal_dim: int):

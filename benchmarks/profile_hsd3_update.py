@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
-from hsd3_update import OBS_SIZE, DirectHSD3, random_batches  # noqa: E402
+from hsd3_update import OBS_SIZE, VARIANTS, random_batches  # noqa: E402
 
 from hsdjax.agents import hsd3  # noqa: E402
 from hsdjax.goal_spaces import walker_goal_space  # noqa: E402
@@ -37,7 +37,7 @@ from hsdjax.goal_spaces import walker_goal_space  # noqa: E402
 def build(variant: str, matmul_dtype, batch: int, updates: int, seeds: int):
     config = hsd3.HSD3Config(matmul_dtype=matmul_dtype)
     base = hsd3.make_hsd3(OBS_SIZE, walker_goal_space(), config)
-    agent = base if variant == "factorized" else DirectHSD3(**vars(base))
+    agent = VARIANTS[variant](**vars(base))
     state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(0), seeds))
     batches = jax.vmap(random_batches, in_axes=(0, None, None, None, None))(
         jax.random.split(jax.random.key(1), seeds), updates, batch, *agent.masks.shape
@@ -98,7 +98,7 @@ def summarize(events: list[dict], calls: int, top: int) -> tuple[list[dict], dic
 def main(argv=None) -> None:
     gpu = jax.default_backend() == "gpu"
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--variant", default="factorized", choices=["direct", "factorized"])
+    p.add_argument("--variant", default="factorized", choices=list(VARIANTS))
     p.add_argument("--matmul-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--seeds", type=int, default=9 if gpu else 2)

@@ -267,15 +267,12 @@ def test_bfloat16_all_subsets_q_matches_the_float32_numbers():
     goals = jax.random.uniform(ks[3], (b, n_subsets, goal_dim), minval=-1, maxval=1)
     time = jnp.zeros((b, n_subsets))
     exact = np.asarray(hsd3.all_subsets_q(f32, params, obs, goals, time))
-    stored = hsd3.all_subsets_q(bf16, params, obs, goals, time)
-    kept = hsd3.all_subsets_q(bf16, params, obs, goals, time, hidden_in_matmul_dtype=False)
-    assert stored.dtype == jnp.float32
+    rounded = hsd3.all_subsets_q(bf16, params, obs, goals, time)
+    assert rounded.dtype == jnp.float32
     # Every matmul rounds its inputs to bfloat16 (8 bits of mantissa): close to float32, not equal.
     scale = np.abs(exact).max()
-    np.testing.assert_allclose(np.asarray(stored), exact, atol=0.05 * scale)
-    assert np.abs(np.asarray(stored) - exact).max() > 0
-    # Storing the activations in bfloat16 changes no forward value: the matmuls round them anyway.
-    np.testing.assert_allclose(np.asarray(stored), np.asarray(kept), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rounded), exact, atol=0.05 * scale)
+    assert np.abs(np.asarray(rounded) - exact).max() > 0
 
 
 # ------------------------------------------------------------------------------------------------

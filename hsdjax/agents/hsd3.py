@@ -312,12 +312,7 @@ class SubsetGoalCritic(nn.Module):
 
 
 def all_subsets_q(
-    critic: SubsetGoalCritic,
-    params: PyTree,
-    obs: Array,
-    goals: Array,
-    time: Array,
-    hidden_in_matmul_dtype: bool = True,
+    critic: SubsetGoalCritic, params: PyTree, obs: Array, goals: Array, time: Array
 ) -> Array:
     """Q_k(s, F, g^F, time) for every goal space F at once: (num_critics, B, N).
 
@@ -328,11 +323,6 @@ def all_subsets_q(
     (g^F in F's channel, one_hot(F), time) reduce to g^F @ W_chan[F] + W_onehot[F] + time W_time,
     so nothing multiplies the N*n + N inputs that are 0. obs (B, d); goals (B, N, n), 0 outside
     F; time (B, N).
-
-    With a lower ``critic.matmul_dtype`` (bfloat16) the hidden activations (K, B, N, H), the
-    largest tensors of an update, are stored in it (``hidden_in_matmul_dtype``): the next matmul
-    rounds them to it anyway, so the forward values are the same and the memory traffic is half
-    (their gradients are then rounded to it too).
     """
     tower = params["params"]["twin"]["towers"]
     dense = [tower["trunk"][f"dense_{i}"] for i in range(critic.depth)]
@@ -366,9 +356,7 @@ def all_subsets_q(
     def bias(layer: dict) -> Array:
         return layer["bias"][:, None, None, :]
 
-    low = dtype is not None and jnp.dtype(dtype) != jnp.float32
-    hidden_dtype = dtype if low and hidden_in_matmul_dtype else jnp.float32
-    h = nn.relu(input_term(dense[0]["kernel"]) + bias(dense[0])).astype(hidden_dtype)
+    h = nn.relu(input_term(dense[0]["kernel"]) + bias(dense[0]))
     hidden = h.shape[-1]
     for layer in dense[1:]:
         kernel = layer["kernel"]  # rows: [h, obs, action features], as SkipMLP concatenates
@@ -376,7 +364,7 @@ def all_subsets_q(
             matmul("kbfh,khg->kbfg", h, kernel[:, :hidden], dtype)
             + input_term(kernel[:, hidden:])
             + bias(layer)
-        ).astype(hidden_dtype)
+        )
     out = tower["out"]
     q = matmul("kbfh,kho->kbfo", h, out["kernel"], dtype)[..., 0]
     return q + out["bias"][:, 0, None, None]
@@ -849,9 +837,7 @@ def make_hsd3(
             n_subsets, goal_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
         ),
         critic=SubsetGoalCritic(
-            config.hidden,
-            config.depth,
-            config.matmul_dtype,
+            config.hidden, config.depth, config.matmul_dtype,
             channels=config.critic_input == "channels",
         ),  # fmt: skip
         policy_optimizer=policy_optimizer,
