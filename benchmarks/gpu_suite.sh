@@ -13,9 +13,11 @@ run() { echo "== $*"; python3 "$@" --out "$out" 2>&1; }
 run benchmarks/env_throughput.py --robots walker --envs $sizes --name env_throughput_walker_gpu
 run benchmarks/env_throughput.py --robots humanoid --envs $sizes --name env_throughput_humanoid_gpu
 run benchmarks/task_throughput.py --envs 4096 --jobs 16 --name task_throughput_gpu  # one barrier round
+run benchmarks/goal_wall_ball.py --name goal_wall_ball_gpu
 run benchmarks/pretrain_throughput.py --runs walker:paper_parallel walker:fast \
   walker:paper_parallel:bfloat16 humanoid:paper_parallel --name pretrain_throughput_gpu
 run benchmarks/hsd3_update.py --name hsd3_update_gpu
+run benchmarks/profile_hsd3_update.py --name profile_hsd3_update_gpu
 run benchmarks/highlevel_throughput.py --seeds 1 3 9 --name highlevel_throughput_walker_gpu
 run benchmarks/physics_settings.py --no-fidelity --robots walker --name physics_speed_walker_gpu
 [ "$quick" = quick ] || run benchmarks/physics_settings.py --no-fidelity --robots humanoid \

@@ -31,12 +31,14 @@ import os
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
 
 import hsdjax.envs as envs
 from hsdjax.envs import physics
+from hsdjax.envs.tasks.goal_wall import scene_model
 
 B, T = 8, 3
 
@@ -89,7 +91,8 @@ def program(robot, task):
                       qvel=jnp.where(qvel_set, qvel_val, d.qvel))  # fmt: skip
         d = jax.vmap(mjx.kinematics, in_axes=(None, 0))(env.model, d)
         pick = lambda new, old: jnp.where(  # noqa: E731
-            course_set.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
+            course_set.reshape((-1,) + (1,) * (old.ndim - 1)), new, old
+        )
         task_state = s.task.replace(progress=jnp.where(course_set, progress, s.task.progress),
                                     course=jax.tree.map(pick, course, s.task.course))  # fmt: skip
         s = s.replace(data=d, task=task_state, steps=steps)
@@ -382,6 +385,62 @@ def test_goal_wall_hits(robot):
         hit = int(np.argmax(ended[:, row]))
         assert ended[hit, row] == 1.0 and traj["terminal"][hit, row] == 1.0, row
         assert r[hit, row] == expected and r[:, row].sum() == expected, (row, r[:, row])
+
+
+def _roll_ball(m, env, steps=150):
+    """The ball's (qpos, qvel) over `steps` physics steps after starting on the floor at 2 m/s
+    away from the robot, sliding (no spin)."""
+    d = mujoco.MjData(m)
+    a, v = env.ball_qpos, env.ball_dof
+    radius = float(m.geom_size[env.ball_geom][0])
+    if env.planar:  # slides x, z are offsets from the body's start height
+        d.qpos[a + 1] = radius - float(m.body_pos[env.ball_body][2])
+    else:
+        d.qpos[a + 2] = radius
+    d.qvel[v] = 2.0
+    n_pos, n_vel = (3, 3) if env.planar else (7, 6)
+    out = []
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+        out.append(np.concatenate([d.qpos[a : a + n_pos], d.qvel[v : v + n_vel]]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("robot", envs.ROBOTS)
+def test_goal_wall_ball_rolls_as_published(robot):
+    env = make(robot, "goal_wall")
+    ours = _roll_ball(scene_model(env), env)
+    published = _roll_ball(scene_model(env, published_ball_condim=6), env)
+    # The explicit ball-floor pair reproduces the prioritized condim-6 contact (MuJoCo C).
+    np.testing.assert_allclose(ours, published, atol=1e-6)
+    # ...where a plain condim-3 contact would not roll the ball the same way.
+    sliding_only = _roll_ball(scene_model(env, published_ball_condim=3), env)
+    assert np.abs(sliding_only - published).max() > 1e-3
+    # The ball slid, then rolled: it moved on and slowed down.
+    assert 0.5 < ours[-1, 0] - ours[0, 0] and 0 < ours[-1, -6 if robot == "humanoid" else -3] < 2
+
+
+@pytest.mark.parametrize("robot", envs.ROBOTS)
+def test_goal_wall_ball_robot_contacts_are_capped(robot):
+    env = make(robot, "goal_wall")
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    torso = env.robot.body_ids[0]
+    mujoco.mj_forward(m, d)
+    a = env.ball_qpos
+    if env.planar:  # move the ball onto the torso
+        d.qpos[a] = d.xpos[torso][0] - m.body_pos[env.ball_body][0]
+        d.qpos[a + 1] = d.xpos[torso][2] - m.body_pos[env.ball_body][2]
+    else:
+        d.qpos[a : a + 3] = d.xpos[torso]
+    mujoco.mj_forward(m, d)
+    ball_contacts = [c for c in d.contact[: d.ncon] if env.ball_geom in (c.geom1, c.geom2)]
+    assert ball_contacts
+    for c in ball_contacts:  # robot geoms only: the floor and the wall are far
+        assert c.dim == 3 and np.allclose(c.friction, [0.7, 0.7, 0.005, 0.005, 0.005])
+    # In MJX they join the robot's capped condim-3 group: only the ball-floor (condim 6) and
+    # ball-wall (condim 1) pairs come on top of the cap.
+    assert int(env._template._impl.ncon) == physics.contact_cap(m) + 2
 
 
 @pytest.mark.parametrize("robot", robots("stairs"))

@@ -12,6 +12,14 @@ The wall collides with the ball only (the robot cannot score once past the line,
 contacts would add one contact pair per robot geom). S^+ = [ball x - torso x, (Humanoid: ball y
 - torso y,) ball z, (Walker: ball pitch wrapped to [-pi, pi],) ball velocities (Walker: vx, vz,
 wy; Humanoid: 6)].
+
+Contacts. The published ball has condim 6 and priority 1, so every contact it makes gets 6
+dimensions (10 constraint rows each, against 4 for condim 3). Here only the ball-floor contact
+keeps them, as an explicit pair with the parameters that priority gave it (same rolling ball);
+ball-robot contacts have condim 3 (sliding friction 0.7 as published, no torsional or rolling
+friction 0.005), which puts them in the robot's capped condim-3 group instead of a group of
+their own, one candidate per robot geom (Humanoid: 19); the ball-wall pair is condim 1, since
+its first contact ends the episode. That took the Humanoid's candidate contacts from 45 to 26.
 """
 
 from __future__ import annotations
@@ -33,7 +41,8 @@ WALL_DISTANCE = 4.0  # from the ball's start
 LINE_BEFORE_WALL = 2.5
 TARGET_HEIGHT = 1.0
 TARGET_RADIUS = 0.4
-BALL_BIT, WALL_BIT = 2, 8  # contype bits: the wall meets the ball and nothing else
+BALL_FRICTION = (0.7, 0.005, 0.005)  # sliding, torsional, rolling (published)
+BALL_SOLREF = (-10000.0, -30.0)  # direct stiffness and damping (published)
 BALL_DISTANCE = {"walker": 2.5, "humanoid": 1.0}
 
 
@@ -92,16 +101,28 @@ class GoalWall(TaskEnv):
                                limited=False)  # fmt: skip
         else:
             ball.add_freejoint(name="ball")
-        ball.add_geom(
+        # Robot geoms (contype 1) meet the ball through its conaffinity; with priority 1 the
+        # ball's condim 3, friction and solref hold for those contacts.
+        ball_geom = ball.add_geom(
             name="ball", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[BALL_RADIUS, 0, 0],
-            mass=BALL_MASS, condim=6, friction=[0.7, 0.005, 0.005], solref=[-10000, -30],
-            priority=1, contype=1 | BALL_BIT, conaffinity=1, rgba=[0.9, 0.9, 0.9, 1],
+            mass=BALL_MASS, condim=3, friction=list(BALL_FRICTION), solref=list(BALL_SOLREF),
+            priority=1, contype=0, conaffinity=1, rgba=[0.9, 0.9, 0.9, 1],
         )  # fmt: skip
         spec.worldbody.add_geom(
             name="wall", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1, 3, 0.1], pos=[wall_x, 0, 1],
             quat=axis_quat((0, 1, 0), -90),  # the plane's normal (local z) faces -x
-            contype=0, conaffinity=BALL_BIT, rgba=[0.5, 0.5, 0.6, 1],
+            contype=0, conaffinity=0, rgba=[0.5, 0.5, 0.6, 1],
         )  # fmt: skip
+        # The ball meets world geoms (floor, wall, corridor walls) only through these pairs.
+        spec.add_exclude(bodyname1="world", bodyname2="ball")
+        slide, spin, roll = BALL_FRICTION
+        spec.add_pair(
+            name="ball_floor", geomname1="ball", geomname2="floor", condim=6,
+            friction=[slide, slide, spin, roll, roll], solref=list(BALL_SOLREF),
+            solimp=list(ball_geom.solimp),
+        )  # fmt: skip
+        spec.add_pair(name="ball_wall", geomname1="ball", geomname2="wall", condim=1,
+                      solref=list(BALL_SOLREF), solimp=list(ball_geom.solimp))  # fmt: skip
         spec.worldbody.add_site(
             name="target", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[TARGET_RADIUS, 0.01, 0],
             pos=[wall_x - 0.02, 0, TARGET_HEIGHT], quat=axis_quat((0, 1, 0), 90),
@@ -159,3 +180,21 @@ class GoalWall(TaskEnv):
             return jnp.concatenate([jnp.stack([ball[0] - torso[0], ball[2], pitch]), v[d : d + 3]])
         rel = jnp.stack([ball[0] - torso[0], ball[1] - torso[1], ball[2]])
         return jnp.concatenate([rel, v[d : d + 6]])
+
+
+def scene_model(env: GoalWall, published_ball_condim: int | None = None) -> mujoco.MjModel:
+    """`env`'s MuJoCo model built again: as the environment has it (None), or with the published
+    ball (reference 3.7: priority 1 and `published_ball_condim` for every contact it makes, no
+    pairs), for comparisons with the published contacts (tests, `benchmarks/goal_wall_ball.py`).
+    Geom, body and joint ids are the same in both."""
+    spec = mujoco.MjSpec.from_file(str(env.robot.xml))
+    if env.walls and env.robot.name == "humanoid":
+        env._add_walls(spec, env.robot.name)
+    env.build(spec, env.robot)
+    if published_ball_condim is not None:
+        for element in [*spec.pairs, *spec.excludes]:
+            spec.delete(element)
+        ball = spec.geom("ball")
+        ball.condim, ball.contype, ball.conaffinity = published_ball_condim, 3, 1
+        spec.geom("wall").conaffinity = 2  # the ball's contype bit 2: the wall meets it only
+    return spec.compile()
