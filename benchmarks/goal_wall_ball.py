@@ -14,29 +14,19 @@ alternate `--repeats` times after compilation, so that both see the same machine
 from __future__ import annotations
 
 import argparse
-import copy
 import statistics
 import sys
 import time
 from pathlib import Path
 
 import jax
-from mujoco import mjx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
-from task_throughput import rollout  # noqa: E402
+from task_throughput import rollout, with_model  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
 from hsdjax.envs.tasks.goal_wall import scene_model  # noqa: E402
-
-
-def with_model(env, mj_model):
-    other = copy.copy(env)
-    other.mj_model = mj_model
-    other.model = mjx.put_model(mj_model, impl="jax")
-    other._template = mjx.make_data(other.model, impl="jax")
-    return other
 
 
 def bench(robot: str, n: int, steps: int, repeats: int) -> list[dict]:

@@ -43,16 +43,21 @@ from hsdjax import envs  # noqa: E402
 from hsdjax.envs import physics  # noqa: E402
 
 
+def with_model(env, mj_model):
+    """The same environment on another MuJoCo model with the same ids (the model fields and the
+    data template that MJX sizes its contacts from)."""
+    other = copy.copy(env)
+    other.mj_model = mj_model
+    other.model = mjx.put_model(mj_model, impl="jax")
+    other._template = mjx.make_data(other.model, impl="jax")
+    return other
+
+
 def without_cap(env):
-    """The same environment with the XML's contact cap lifted (the model fields and the data
-    template that MJX sizes its contacts from)."""
+    """The same environment with the XML's contact cap lifted."""
     if physics.contact_cap(env.mj_model) is None:
         return env
-    free = copy.copy(env)
-    free.mj_model = physics.without_contact_cap(env.mj_model)
-    free.model = mjx.put_model(free.mj_model, impl="jax")
-    free._template = mjx.make_data(free.model, impl="jax")
-    return free
+    return with_model(env, physics.without_contact_cap(env.mj_model))
 
 
 def rollout(env, n: int, steps: int, refresh_period: int = 8):
