@@ -84,21 +84,31 @@ def flops_of(compiled) -> float | None:
     return (cost or {}).get("flops")
 
 
-def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int, seeds: int) -> dict:
+def make_agent(variant: str, matmul_dtype) -> hsd3.HSD3:
     config = hsd3.HSD3Config(matmul_dtype=matmul_dtype)
     base = hsd3.make_hsd3(OBS_SIZE, walker_goal_space(), config)
-    agent = VARIANTS[variant](**vars(base))
+    return VARIANTS[variant](**vars(base))
+
+
+def vmapped_inputs(agent: hsd3.HSD3, seeds: int, updates: int, batch: int):
+    """(state, batches, key) of `seeds` independent runs, for ``jax.vmap(agent.scan_update)``,
+    as `--seeds` trains them."""
+    state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(0), seeds))
+    batches = jax.vmap(random_batches, in_axes=(0, None, None, None, None))(
+        jax.random.split(jax.random.key(1), seeds), updates, batch, *agent.masks.shape
+    )
+    return state, batches, jax.random.split(jax.random.key(2), seeds)
+
+
+def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int, seeds: int) -> dict:
+    agent = make_agent(variant, matmul_dtype)
     if seeds == 1:
         state = jax.jit(agent.init)(jax.random.key(0))
         batches = random_batches(jax.random.key(1), updates, batch, *agent.masks.shape)
         key = jax.random.key(2)
         scan_update = agent.scan_update
-    else:  # independent runs vmapped into one program, as `--seeds` trains them
-        state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(0), seeds))
-        batches = jax.vmap(random_batches, in_axes=(0, None, None, None, None))(
-            jax.random.split(jax.random.key(1), seeds), updates, batch, *agent.masks.shape
-        )
-        key = jax.random.split(jax.random.key(2), seeds)
+    else:
+        state, batches, key = vmapped_inputs(agent, seeds, updates, batch)
         scan_update = jax.vmap(agent.scan_update)
     t0 = time.perf_counter()
     compiled = jax.jit(scan_update).lower(state, batches, key).compile()

@@ -9,7 +9,7 @@ Compiles the same program as ``hsd3_update.py`` (``--variant``, ``--seeds`` runs
 and share of the traced device time), and by kind (matmul, reduction fusion, loop fusion, copy,
 other). Written: the JSON of rows (``--top`` kernels) and, beside it, the optimized HLO text
 of the program, where each kernel's HLO op can be looked up. On a host with no GPU events the
-trace holds only host threads: the rows are then those, marked ``"device": false``.
+trace holds only host threads: the rows are then those, with ``"device_events": false``.
 """
 
 from __future__ import annotations
@@ -28,23 +28,13 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
-from hsd3_update import OBS_SIZE, VARIANTS, random_batches  # noqa: E402
-
-from hsdjax.agents import hsd3  # noqa: E402
-from hsdjax.goal_spaces import walker_goal_space  # noqa: E402
+from hsd3_update import VARIANTS, make_agent, vmapped_inputs  # noqa: E402
 
 
 def build(variant: str, matmul_dtype, batch: int, updates: int, seeds: int):
-    config = hsd3.HSD3Config(matmul_dtype=matmul_dtype)
-    base = hsd3.make_hsd3(OBS_SIZE, walker_goal_space(), config)
-    agent = VARIANTS[variant](**vars(base))
-    state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.key(0), seeds))
-    batches = jax.vmap(random_batches, in_axes=(0, None, None, None, None))(
-        jax.random.split(jax.random.key(1), seeds), updates, batch, *agent.masks.shape
-    )
-    key = jax.random.split(jax.random.key(2), seeds)
-    compiled = jax.jit(jax.vmap(agent.scan_update)).lower(state, batches, key).compile()
-    return compiled, (state, batches, key)
+    agent = make_agent(variant, matmul_dtype)
+    inputs = vmapped_inputs(agent, seeds, updates, batch)
+    return jax.jit(jax.vmap(agent.scan_update)).lower(*inputs).compile(), inputs
 
 
 def kind_of(name: str) -> str:
