@@ -381,6 +381,21 @@ def test_checkpointer_ignores_leftover_temporary_directory(tmp_path):
     ckpt.close()
 
 
+def test_checkpointer_in_flight_save_is_neither_counted_nor_damaged(tmp_path):
+    # The training loops ask for the latest step (for their error messages) at every save, while
+    # the previous async save may still be writing: that step must not be reported as damaged.
+    ckpt = Checkpointer(tmp_path)
+    ckpt.save(3, {"w": jnp.ones((8 * 1024 * 1024,), jnp.float32)}, {"step": 3})  # 32 MB: slow
+    in_flight = not (tmp_path / "3").exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        latest = ckpt.latest_step()
+    assert latest == (None if in_flight else 3)
+    ckpt.wait()
+    assert ckpt.latest_step() == 3
+    ckpt.close()
+
+
 def test_checkpointer_skips_damaged_newest_step(tmp_path):
     _save_steps(tmp_path, [3, 6])
     for p in (tmp_path / "6").iterdir():  # a finalized step emptied afterwards

@@ -132,6 +132,9 @@ class Checkpointer:
     def _complete_steps(self) -> list[int]:
         """Finalized steps whose items are all present, newest first."""
         steps = sorted(self._manager.all_steps(), reverse=True)
+        # orbax lists a step of this manager as soon as its async save starts, while it is still
+        # written under a temporary name: no `<step>/` yet means in flight, not damaged.
+        steps = [s for s in steps if (self.directory / str(s)).is_dir()]
         good = [s for s in steps if self._is_complete(s)]
         for s in steps:
             if s not in good:
