@@ -390,7 +390,7 @@ def test_checkpointer_in_flight_save_is_neither_counted_nor_damaged(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         latest = ckpt.latest_step()
-    assert latest == (None if in_flight else 3)
+    assert latest in ((None, 3) if in_flight else (3,))  # it may finish between the two checks
     ckpt.wait()
     assert ckpt.latest_step() == 3
     ckpt.close()
