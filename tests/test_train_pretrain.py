@@ -382,8 +382,8 @@ def test_checkpointer_ignores_leftover_temporary_directory(tmp_path):
 
 
 def test_checkpointer_in_flight_save_is_neither_counted_nor_damaged(tmp_path):
-    # The training loops ask for the latest step (for their error messages) at every save, while
-    # the previous async save may still be writing: that step must not be reported as damaged.
+    # Asked for the latest step while an async save is still writing, the checkpointer must not
+    # report that step as damaged (a NaN run's error message asks at its next save).
     ckpt = Checkpointer(tmp_path)
     ckpt.save(3, {"w": jnp.ones((8 * 1024 * 1024,), jnp.float32)}, {"step": 3})  # 32 MB: slow
     in_flight = not (tmp_path / "3").exists()

@@ -79,17 +79,25 @@ def save_if_due(ckpt, done: ChunkDone, every: int, state: Any, params: Any, conf
     last), after checking that `params` are finite: a NaN never replaces a good checkpoint."""
     if ckpt is None or not done.due(every):
         return
-    require_finite(params, f"parameters at iteration {done.iteration}: not checkpointed "
-                           f"(the last good checkpoint is step {ckpt.latest_step()})")  # fmt: skip
+    if not all_finite(params):  # the checkpoint folder is listed for this message only
+        raise FloatingPointError(
+            f"non-finite parameters at iteration {done.iteration}: not checkpointed "
+            f"(the last good checkpoint is step {ckpt.latest_step()})"
+        )
     ckpt.save(done.iteration, state, config)
 
 
-def require_finite(tree: Any, what: str) -> None:
-    """Raises FloatingPointError("non-finite " + what) if a floating leaf of `tree` is not
-    finite (one device reduction per leaf; called only before a checkpoint or an export)."""
+def all_finite(tree: Any) -> bool:
+    """Whether every floating leaf of `tree` is finite (one device reduction per leaf; called
+    only before a checkpoint or an export)."""
     leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
-    if not all(bool(jnp.all(jnp.isfinite(x))) for x in leaves):
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+
+
+def require_finite(tree: Any, what: str) -> None:
+    """Raises FloatingPointError("non-finite " + what) unless `all_finite(tree)`."""
+    if not all_finite(tree):
         raise FloatingPointError(f"non-finite {what}")
 
 
-__all__ = ["ChunkDone", "chunks", "log", "require_finite", "save_if_due"]
+__all__ = ["ChunkDone", "all_finite", "chunks", "log", "require_finite", "save_if_due"]
