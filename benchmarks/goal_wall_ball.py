@@ -23,7 +23,7 @@ import jax
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
-from task_throughput import rollout, with_model  # noqa: E402
+from task_throughput import compiled_rollout, with_model  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
 from hsdjax.envs.tasks.goal_wall import scene_model  # noqa: E402
@@ -34,12 +34,10 @@ def bench(robot: str, n: int, steps: int, repeats: int) -> list[dict]:
     variants = {"ours": env, "published": with_model(env, scene_model(env, 6))}
     programs = {}
     for name, e in variants.items():
+        compiled, args, compile_s = compiled_rollout(e, n, steps)
         t0 = time.perf_counter()
-        states = jax.jit(jax.vmap(e.reset))(jax.random.split(jax.random.PRNGKey(0), n))
-        args = (jax.block_until_ready(states), jax.random.PRNGKey(1))
-        compiled = rollout(e, n, steps).lower(*args).compile()
-        jax.block_until_ready(compiled(*args))
-        programs[name] = (compiled, args, time.perf_counter() - t0, [])
+        jax.block_until_ready(compiled(*args))  # the first call, counted with the compile
+        programs[name] = (compiled, args, compile_s + time.perf_counter() - t0, [])
     for _ in range(repeats):
         for compiled, args, _, times in programs.values():
             t0 = time.perf_counter()

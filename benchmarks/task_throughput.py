@@ -85,6 +85,16 @@ def rollout(env, n: int, steps: int, refresh_period: int = 8):
     return run
 
 
+def compiled_rollout(env, n: int, steps: int):
+    """(compiled `rollout`, its arguments: `n` reset states and a key, seconds taken: the reset's
+    compile and run and the rollout's compile)."""
+    t0 = time.perf_counter()
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+    args = (jax.block_until_ready(states), jax.random.PRNGKey(1))
+    compiled = rollout(env, n, steps).lower(*args).compile()
+    return compiled, args, time.perf_counter() - t0
+
+
 def wait_for_all(barrier: str, me: str, count: int, timeout_s: float = 900.0) -> None:
     """Marks this worker compiled and waits until `count` workers are."""
     Path(barrier, me).touch()
@@ -99,11 +109,7 @@ def bench(robot: str, task: str, n: int, steps: int, repeats: int, lock: str | N
     task = task.removesuffix(UNCAPPED)
     env = envs.make(robot, task)
     env = env if capped else without_cap(env)
-    t0 = time.perf_counter()
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
-    args = (jax.block_until_ready(states), jax.random.PRNGKey(1))
-    compiled = rollout(env, n, steps).lower(*args).compile()
-    compile_s = time.perf_counter() - t0  # reset (compile and run) and the rollout's compile
+    compiled, args, compile_s = compiled_rollout(env, n, steps)
     if barrier is not None:
         wait_for_all(barrier[0], f"{robot}-{task}-{n}", barrier[1])
     with open(lock or "/dev/null", "a") as f:
