@@ -104,12 +104,7 @@ class TaskEnv(RobotEnv):
         config.validate()
         self.config = config
         self._pool_names: list[str] = []
-        spec = mujoco.MjSpec.from_file(str(robot.xml))
-        spec.modelname = f"{robot.name}_{self.name}"
-        if self.walls and robot.name == "humanoid":
-            self._add_walls(spec, robot.name)
-        self.build(spec, robot)
-        super().__init__(robot, spec.compile())
+        super().__init__(robot, self.scene_spec(robot).compile())
         m = self.mj_model
         self.pool_ids = self.geom_ids(self._pool_names)
         self.robot_nq, self.robot_nv = robot.mj_model.nq, robot.mj_model.nv
@@ -138,6 +133,15 @@ class TaskEnv(RobotEnv):
         )
 
     # -- scene helpers ---------------------------------------------------------------------------
+
+    def scene_spec(self, robot: Robot) -> mujoco.MjSpec:
+        """The task's scene, uncompiled: the robot's XML, the corridor walls (Humanoid), `build`."""
+        spec = mujoco.MjSpec.from_file(str(robot.xml))
+        spec.modelname = f"{robot.name}_{self.name}"
+        if self.walls and robot.name == "humanoid":
+            self._add_walls(spec, robot.name)
+        self.build(spec, robot)
+        return spec
 
     @staticmethod
     def _add_walls(spec: mujoco.MjSpec, robot_name: str) -> None:

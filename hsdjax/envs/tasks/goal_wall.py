@@ -187,10 +187,7 @@ def scene_model(env: GoalWall, published_ball_condim: int | None = None) -> mujo
     ball (reference 3.7: priority 1 and `published_ball_condim` for every contact it makes, no
     pairs), for comparisons with the published contacts (tests, `benchmarks/goal_wall_ball.py`).
     Geom, body and joint ids are the same in both."""
-    spec = mujoco.MjSpec.from_file(str(env.robot.xml))
-    if env.walls and env.robot.name == "humanoid":
-        env._add_walls(spec, env.robot.name)
-    env.build(spec, env.robot)
+    spec = env.scene_spec(env.robot)
     if published_ball_condim is not None:
         for element in [*spec.pairs, *spec.excludes]:
             spec.delete(element)
