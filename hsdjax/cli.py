@@ -116,8 +116,11 @@ def cmd_train(args, field_names) -> int:
     except ValueError as e:
         raise SystemExit(f"hsdjax train: {e}") from None
     runs, run = config.runs(), config.run
-    print(f"{args.method} on {config.robot}/{config.task} ({run.preset}): {len(runs)} runs x "
-          f"{run.total_samples:,} samples, {run.num_envs} environments each", flush=True)
+    print(
+        f"{args.method} on {config.robot}/{config.task} ({run.preset}): {len(runs)} runs x "
+        f"{run.total_samples:,} samples, {run.num_envs} environments each",
+        flush=True,
+    )
     result = downstream.train(config, out_dir=args.out, resume=args.resume)
     if result.evaluations:
         means = result.evaluations[-1]["return_mean"]
@@ -254,19 +257,26 @@ def main(argv=None) -> int:
                    help="environment override, e.g. ctrl_cost=0.001 (repeatable)")  # fmt: skip
     fields = _config_options(p, SkillPretrainConfig)
 
-    p_train = sub.add_parser("train", help="a method on a benchmark task, many seeds at once",
-                             description="High-level training (Algorithm 2) and the baselines. "
-                             "Every config field is an option; unknown ones for the method fail.")
+    p_train = sub.add_parser(
+        "train",
+        help="a method on a benchmark task, many seeds at once",
+        description="High-level training (Algorithm 2) and the baselines. "
+        "Every config field is an option; unknown ones for the method fail.",
+    )
     p_train.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
     p_train.add_argument("--task", default="hurdles", choices=list(BENCHMARK_TASKS))
     p_train.add_argument("--method", default="hsd3", choices=list(METHODS))
     p_train.add_argument("--preset", default="smoke", choices=["paper", "parallel", "smoke"])
-    p_train.add_argument("--skills", default=None,
-                         help="pre-training run directory (or its skill/); not for sac")
+    p_train.add_argument(
+        "--skills", default=None, help="pre-training run directory (or its skill/); not for sac"
+    )
     p_train.add_argument("--seeds", type=int, default=1, help="independent runs in one program")
-    p_train.add_argument("--goal-spaces", default=None,
-                         help="comma-separated goal-space names: SD's one, SD*'s sweep, or "
-                         "those HSD-3 / HSD-Bandit choose from (default: the method's)")
+    p_train.add_argument(
+        "--goal-spaces",
+        default=None,
+        help="comma-separated goal-space names: SD's one, SD*'s sweep, or "
+        "those HSD-3 / HSD-Bandit choose from (default: the method's)",
+    )
     p_train.add_argument("--out", required=True, help="run directory")
     p_train.add_argument("--resume", action="store_true")
     p_train.add_argument("--checkpoint-every", type=int, default=0,
@@ -274,16 +284,24 @@ def main(argv=None) -> int:
     p_train.add_argument("--time-budget-min", type=float, default=0.0,
                          help="stop (evaluated, checkpointed) after this many wall-clock minutes, "
                          "compilation included; --resume continues (0: no limit)")  # fmt: skip
-    p_train.add_argument("--env", action="append", metavar="NAME=VALUE",
-                         help="environment override, e.g. episode_length=500 (repeatable)")
+    p_train.add_argument(
+        "--env",
+        action="append",
+        metavar="NAME=VALUE",
+        help="environment override, e.g. episode_length=500 (repeatable)",
+    )
     train_fields = _config_options(p_train, HSD3TrainConfig, FlatSACConfig)
 
     p_report = sub.add_parser("report", help="learning curves and a Table-1 markdown table")
     p_report.add_argument("runs", nargs="+", help="run directories or folders holding them")
     p_report.add_argument("--out", required=True, help="directory for table.md, curves.png")
     p_report.add_argument("--metric", default="return", choices=["return", "score"])
-    p_report.add_argument("--at-samples", type=float, default=None,
-                          help="report the evaluation nearest this many samples per run")
+    p_report.add_argument(
+        "--at-samples",
+        type=float,
+        default=None,
+        help="report the evaluation nearest this many samples per run",
+    )
 
     p_pipe = sub.add_parser("pipeline", help="pre-train skills, train the methods, report")
     p_pipe.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
@@ -292,8 +310,12 @@ def main(argv=None) -> int:
     p_pipe.add_argument("--tasks", default=None, help="comma-separated (default: the preset's)")
     p_pipe.add_argument("--methods", default=None, help="comma-separated (default: the preset's)")
     p_pipe.add_argument("--seeds", type=int, default=None)
-    p_pipe.add_argument("--train-time-budget-min", type=float, default=None,
-                        help="wall-clock minutes per task and method (default: the preset's)")
+    p_pipe.add_argument(
+        "--train-time-budget-min",
+        type=float,
+        default=None,
+        help="wall-clock minutes per task and method (default: the preset's)",
+    )
 
     p_plot = sub.add_parser("plot", help="draw a run's learning curves to PNG")
     p_plot.add_argument("run", help="run directory with metrics.jsonl")

@@ -237,7 +237,6 @@ def test_vmapped_seeds_are_independent(multi):
     assert not np.allclose(rows[0], rows[1])
 
 
-
 def _replay_rows(result) -> dict[str, np.ndarray]:
     rb = result.state.replay
     size = int(rb.size)

@@ -837,9 +837,11 @@ def make_hsd3(
             n_subsets, goal_dim, config.hidden, config.depth, matmul_dtype=config.matmul_dtype
         ),
         critic=SubsetGoalCritic(
-            config.hidden, config.depth, config.matmul_dtype,
+            config.hidden,
+            config.depth,
+            config.matmul_dtype,
             channels=config.critic_input == "channels",
-        ),  # fmt: skip
+        ),
         policy_optimizer=policy_optimizer,
         critic_optimizer=optax.adam(config.critic_lr),
         alpha_optimizer=optax.adam(config.alpha_lr),

@@ -91,16 +91,26 @@ def _tiny(robot: str) -> PipelineConfig:
 PIPELINE_PRESETS = {
     "tiny": _tiny,
     "gpu": lambda robot: PipelineConfig(
-        robot=robot, preset="gpu", pretrain_preset="fast",
-        pretrain_overrides=(("time_budget_min", 5.0),), train_preset="parallel",
-        tasks=("hurdles", "stairs", "pole_balance"), methods=("hsd3", "sac"), seeds=3,
+        robot=robot,
+        preset="gpu",
+        pretrain_preset="fast",
+        pretrain_overrides=(("time_budget_min", 5.0),),
+        train_preset="parallel",
+        tasks=("hurdles", "stairs", "pole_balance"),
+        methods=("hsd3", "sac"),
+        seeds=3,
         train_time_budget_min=10.0,
-    ),  # fmt: skip
+    ),
     "paper": lambda robot: PipelineConfig(
-        robot=robot, preset="paper", pretrain_preset="paper", train_preset="paper",
-        tasks=envs_lib.BENCHMARK_TASKS, methods=downstream.METHODS, seeds=3,
+        robot=robot,
+        preset="paper",
+        pretrain_preset="paper",
+        train_preset="paper",
+        tasks=envs_lib.BENCHMARK_TASKS,
+        methods=downstream.METHODS,
+        seeds=3,
         checkpoint_every=10_000,
-    ),  # fmt: skip
+    ),
 }
 
 
