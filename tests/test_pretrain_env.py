@@ -588,8 +588,9 @@ def test_vmapped_step_matches_single_jitted_step():
     for i in range(6):
         one = single(row(s, i), actions[i])
         # Batched and single computations may round differently in float32: what the agent sees
-        # agrees to 1e-5, the internal solver arrays (accelerations) relative to their scale.
-        tree_allclose(row(out, i).replace(data=one.data), one, atol=2e-5)
+        # agrees to 2e-5 absolute or 1e-5 relative (joint velocities of ~12 rad/s have been seen
+        # 2.0e-5 apart, 1.7e-6 relative), the internal solver arrays relative to their scale.
+        tree_allclose(row(out, i).replace(data=one.data), one, atol=2e-5, rtol=1e-5)
         for x, y in zip(jax.tree.leaves(row(out.data, i)), jax.tree.leaves(one.data), strict=True):
             x, y = np.asarray(x), np.asarray(y)
             scale = np.abs(y).max() if y.size and np.issubdtype(y.dtype, np.floating) else 0
