@@ -16,7 +16,7 @@ at once. Timing waits until every worker has compiled (a barrier: compiling proc
 for the host CPU that launches the GPU's kernels, which skewed a first run by up to 1.8x), then
 the workers take turns: each holds an exclusive file lock while it times. With more programs
 than `--jobs`, later batches start compiling while the first still times, so give `--jobs` at
-least the number of programs (16 for both robots at one batch size). Compiling does not scale
+least the number of programs (16 for both robots at one batch size). Compiling did not scale
 with the host's cores: on a 16-core GPU host a Humanoid program compiled in 70-77 s with 4 jobs,
 while 16 Humanoid programs (1,024 and 16,384 environments) at once had not compiled after 200 s.
 Within a 10-minute call, time one robot at one batch size (8 programs, `--jobs 8`) per command.
