@@ -18,7 +18,8 @@ the workers take turns: each holds an exclusive file lock while it times. With m
 than `--jobs`, later batches start compiling while the first still times, so give `--jobs` at
 least the number of programs (16 for both robots at one batch size). Compiling did not scale
 with the host's cores: on a 16-core GPU host a Humanoid program compiled in 70-77 s with 4 jobs,
-while 16 Humanoid programs (1,024 and 16,384 environments) at once had not compiled after 200 s.
+while 16 Humanoid programs (1,024 and 16,384 environments) at once had not compiled after 200 s;
+Walker programs took 40-44 s with 4 jobs, and 16 at once had not compiled after 140 s.
 Within a 10-minute call, time one robot at one batch size (8 programs, `--jobs 8`) per command.
 """
 
