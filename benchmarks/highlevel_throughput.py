@@ -9,6 +9,11 @@ after compilation. Reported: environment samples/s over all seeds, per seed, and
 wall-clock of `--budget` samples per seed (5M: the appendix's Walker budget) for that many seeds
 at once. The skill is a freshly initialized network of the pre-training preset's width (speed does
 not depend on its weights) unless `--skill DIR` names an exported one.
+
+On a GPU the rows' programs compile at once, in threads (`--no-compile-together` compiles each
+just before it is timed); each row is then timed alone. Their first chunks then share the card, so
+`compile_and_first_chunk_s` is the time with `compiled_alongside` other programs compiling and
+running, and `peak_device_bytes` (the process's peak) holds every row's state, not one row's.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import argparse
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -36,7 +42,8 @@ def fresh_skill(robot: str, hidden: int, directory: Path) -> Path:
     return export_skill(directory / "skill", trainer, params)
 
 
-def bench(args, seeds: int, skill: str) -> dict:
+def warm_up(args, seeds: int, skill: str) -> tuple:
+    """(the program for `seeds` runs, its state after one compiled chunk, seconds that took)."""
     config = downstream.make_config(
         args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=seeds,
         skill=None if args.method == "sac" else skill, warmup_samples=0,
@@ -47,7 +54,12 @@ def bench(args, seeds: int, skill: str) -> dict:
     state = mr.init_call()
     state, stats = mr.chunk_call(state, args.iterations)
     jax.block_until_ready(stats)
-    first = time.perf_counter() - t0
+    return mr, state, time.perf_counter() - t0
+
+
+def bench(args, seeds: int, warmed: tuple) -> dict:
+    mr, state, first = warmed
+    config = mr.config
     t0 = time.perf_counter()
     state, stats = mr.chunk_call(state, args.iterations)
     jax.block_until_ready(stats)
@@ -62,6 +74,7 @@ def bench(args, seeds: int, skill: str) -> dict:
         "batch_size": run.batch_size, "matmul_dtype": run.matmul_dtype,
         "iterations_timed": args.iterations,
         "compile_and_first_chunk_s": round(first, 1),
+        "compiled_alongside": len(args.seeds) - 1 if args.compile_together else 0,
         "samples_per_s_total": round(per_seed * seeds),
         "samples_per_s_per_seed": round(per_seed),
         "updates_per_s_per_seed": round(run.updates_per_iter * args.iterations / run_s, 1),
@@ -94,15 +107,28 @@ def main(argv=None) -> None:
     )
     p.add_argument("--skill", default=None, help="an exported skill (default: a fresh one)")
     p.add_argument("--skill-hidden", type=int, default=1024 if gpu else 32)
+    p.add_argument(
+        "--compile-together",
+        action=argparse.BooleanOptionalAction,
+        default=gpu,
+        help="compile every row's program at once in threads, then time them one at a time "
+        "(default on a GPU: three GPU compilations one after another took most of a device call)",
+    )
     p.add_argument("--out", default=None)
     p.add_argument("--name", default=None)
     args = p.parse_args(argv)
     facts = device_facts()
     with tempfile.TemporaryDirectory() as tmp:
         skill = args.skill or str(fresh_skill(args.robot, args.skill_hidden, Path(tmp)))
+        if args.compile_together:
+            # XLA compiles outside the GIL, so the programs compile side by side on the host's
+            # cores; each is then timed alone, with nothing else on the card.
+            with ThreadPoolExecutor(len(args.seeds)) as pool:
+                warmed = list(pool.map(lambda n: warm_up(args, n, skill), args.seeds))
         rows = []
-        for seeds in args.seeds:
-            rows.append(bench(args, seeds, skill))
+        for k, seeds in enumerate(args.seeds):
+            program = warmed[k] if args.compile_together else warm_up(args, seeds, skill)
+            rows.append(bench(args, seeds, program))
             path = write_rows("highlevel_throughput", facts, rows, args)
     print("wrote", path)
 
