@@ -48,6 +48,7 @@ def warm_up(args, seeds: int, skill: str) -> tuple:
         args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=seeds,
         skill=None if args.method == "sac" else skill, warmup_samples=0,
         matmul_dtype=args.matmul_dtype,
+        **({} if args.updates_per_iter is None else {"updates_per_iter": args.updates_per_iter}),
     )  # fmt: skip
     mr = downstream.make_multirun(config)
     t0 = time.perf_counter()
@@ -104,6 +105,13 @@ def main(argv=None) -> None:
         default="float32",
         choices=["float32", "bfloat16"],
         help="the high level's matmuls (float32: TF32 on recent GPUs, JAX's default)",
+    )
+    p.add_argument(
+        "--updates-per-iter",
+        type=int,
+        default=None,
+        help="updates per iteration (default: the preset's, one per sample in `parallel`); "
+        "fewer is a deviation from Table 5's schedule",
     )
     p.add_argument("--skill", default=None, help="an exported skill (default: a fresh one)")
     p.add_argument("--skill-hidden", type=int, default=1024 if gpu else 32)
