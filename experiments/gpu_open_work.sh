@@ -20,7 +20,7 @@
 set -u
 out=${1:?usage: gpu_open_work.sh OUT_DIR}
 mkdir -p "$out/bench"
-step() { echo "== $(date +%T) $*"; "$@"; echo "== $(date +%T) exit $?"; }
+step() { echo "== $(date +%T) $*"; "$@"; local rc=$?; echo "== $(date +%T) exit $rc"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 
 SKILLS=${SKILLS:-docs/results/walker_cpu_skill} TRAIN_ARGS=${TRAIN_ARGS:-"--eval-every 250"} \
