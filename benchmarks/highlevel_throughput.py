@@ -58,9 +58,10 @@ def warm_up(args, seeds: int, skill: str) -> tuple:
     return mr, state, time.perf_counter() - t0
 
 
-def bench(args, seeds: int, warmed: tuple) -> dict:
+def bench(args, warmed: tuple) -> dict:
     mr, state, first = warmed
     config = mr.config
+    seeds = config.seeds
     t0 = time.perf_counter()
     state, stats = mr.chunk_call(state, args.iterations)
     jax.block_until_ready(stats)
@@ -132,11 +133,12 @@ def main(argv=None) -> None:
             # XLA compiles outside the GIL, so the programs compile side by side on the host's
             # cores; each is then timed alone, with nothing else on the card.
             with ThreadPoolExecutor(len(args.seeds)) as pool:
-                warmed = list(pool.map(lambda n: warm_up(args, n, skill), args.seeds))
+                programs = list(pool.map(lambda n: warm_up(args, n, skill), args.seeds))
+        else:  # lazily: each compiles just before it is timed
+            programs = (warm_up(args, n, skill) for n in args.seeds)
         rows = []
-        for k, seeds in enumerate(args.seeds):
-            program = warmed[k] if args.compile_together else warm_up(args, seeds, skill)
-            rows.append(bench(args, seeds, program))
+        for program in programs:
+            rows.append(bench(args, program))
             path = write_rows("highlevel_throughput", facts, rows, args)
     print("wrote", path)
 
