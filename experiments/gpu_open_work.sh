@@ -2,11 +2,15 @@
 # The GPU measurements the open issues still lack, in priority order, as one background job, so
 # that one machine start serves the whole device session: a start that fails costs 1.5-3 minutes
 # of the session's 30 (on 2026-12-17, 13 failed starts and 3 refusals took 1,486 s, and the
-# 314 s left were too few to start a machine):
-#   (setsid bash experiments/gpu_open_work.sh /tmp/open_work > /tmp/open_work.log 2>&1 &)
-# in the first device call (after the usual pip/PYTHONPATH line), followed there and in each
-# chained call (made within the 30 s the machine stays warm) by
-#   sleep 560; tar czf $OUT/open_work.tgz -C /tmp --exclude=checkpoints open_work open_work.log
+# 314 s left were too few to start a machine).
+# The same device command serves every call (after the usual pip/PYTHONPATH line): it starts the
+# job unless this machine already runs it, then packs what the job has written every 30 s, so a
+# call cut short by its time limit (which shrinks as the session's device time runs out) still
+# brings back the latest complete tarball; chain calls within the 30 s the machine stays warm:
+#   [ -f /tmp/open_work.log ] || (setsid bash experiments/gpu_open_work.sh /tmp/open_work \
+#     > /tmp/open_work.log 2>&1 &); while sleep 30; do tar czf $OUT/t.tgz -C /tmp \
+#     --exclude=checkpoints open_work open_work.log && mv $OUT/t.tgz $OUT/open_work.tgz; \
+#     grep -q "all done" /tmp/open_work.log && break; done
 # Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has):
 #   1. Issue 5: HSD-3 against SAC on Walker Hurdles, Stairs and PoleBalance, 3 seeds each, with
 #      the committed CPU skill, STUDY_MIN (default 7) minutes per run (study/).
