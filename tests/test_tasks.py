@@ -352,6 +352,9 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
     d0 = mjx.make_data(free, impl="jax")
     s = {k: jnp.broadcast_to(getattr(d0, k), (n, *getattr(d0, k).shape)) for k in fields}
     s["qpos"] = jnp.asarray(qpos)
+    # Committed to the device like the step's outputs that replace it: an uncommitted first
+    # state would make the second call lower and compile each program again.
+    s = jax.device_put(s, jax.devices()[0])
     out_a, out_c = [], []
     for t in range(steps * env.substeps):
         s["ctrl"] = actions[t // env.substeps]
