@@ -482,10 +482,26 @@ def within(a, lo, hi, tol=1e-3):
 
 
 @pytest.mark.parametrize("robot", envs.ROBOTS)
+@pytest.mark.parametrize("task", ("limbo", "hurdles_limbo"))
+def test_every_bar_can_be_passed_in_a_valid_state(robot, task):
+    # Passing a bar takes the torso under it, and the robot must stay valid: torso at least 0.9 m
+    # high, and for the Walker |pitch| <= 1.4 rad (appendix B.1, B.2). The lowest the top of the
+    # torso capsule (centred on the body) can then be: the Walker's, along the body's z axis,
+    # tilted by 1.4 rad; the Humanoid's, across the body, held level. Appendix A's Humanoid bars,
+    # U(0.9, 1.2), fail this (0.9 < 0.97): the published U(1.0, 1.3) is used.
+    m = make(robot, task).mj_model
+    torso = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "torso")
+    assert m.geom_type[torso] == mujoco.mjtGeom.mjGEOM_CAPSULE and not np.any(m.geom_pos[torso])
+    radius, half = m.geom_size[torso][:2]
+    lowest_top = 0.9 + radius + (half * np.cos(1.4) if robot == "walker" else 0.0)
+    assert make(robot, task).config.bar_height[0] > lowest_top + 0.02  # 2 cm to spare
+
+
+@pytest.mark.parametrize("robot", envs.ROBOTS)
 def test_course_randomization(robot):
     many = jax.random.split(jax.random.PRNGKey(3), 256)
     draw = lambda task: jax.device_get(jax.jit(jax.vmap(make(robot, task).sample_course))(many))  # noqa: E731
-    bars = {"walker": (1.2, 1.5), "humanoid": (0.9, 1.2)}[robot]
+    bars = {"walker": (1.2, 1.5), "humanoid": (1.0, 1.3)}[robot]  # Humanoid: published, not A
     c = draw("hurdles")
     assert within(c.x[:, 0] - 1.0, 3, 6) and within(np.diff(c.x, axis=1), 3, 6)
     assert within(c.half_height, 0.1, 0.3)

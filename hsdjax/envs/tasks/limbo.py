@@ -1,8 +1,13 @@
 """Limbo (appendix A, reference 3.3): bars to pass under, +1 per bar passed.
 
 Bars are capsules of radius 0.1 across the corridor at x_i (spaced as hurdles). Bar i's lower
-edge is at H_i ~ U(1.2, 1.5) m for the Walker and U(0.9, 1.2) m for the Humanoid (appendix A;
-the published code draws U(1.0, 1.3) for the Humanoid). Touching a bar is not penalized.
+edge is at H_i ~ U(1.2, 1.5) m for the Walker (appendix A) and U(1.0, 1.3) m for the Humanoid,
+as the published code draws it. Appendix A gives U(0.9, 1.2) for the Humanoid, which its own
+validity rule rules out: the Humanoid is valid while its torso body is at least 0.9 m high
+(appendix B.2), and its torso capsule (radius 0.07, centred on that body) then reaches at least
+0.97 m in any orientation, so the 23% of such bars whose lower edge is below 0.97 m could not be
+passed without falling (`--env bar_height=0.9,1.2` restores the range). Touching a bar is not
+penalized.
 S^+ = [distance to the next bar, the height of its top (H + 0.2), 1 if not yet cleared]; past
 the last bar it reads [1, 2, flag], as published.
 """
@@ -27,7 +32,7 @@ from hsdjax.envs.tasks.base import (
 from hsdjax.envs.tasks.hurdles import FIRST_OFFSET, POOL
 
 BAR_RADIUS = 0.1
-BAR_HEIGHT = {"walker": (1.2, 1.5), "humanoid": (0.9, 1.2)}  # lower edge, appendix A
+BAR_HEIGHT = {"walker": (1.2, 1.5), "humanoid": (1.0, 1.3)}  # lower edge (module doc)
 
 
 @dataclasses.dataclass(frozen=True)
