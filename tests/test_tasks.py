@@ -380,6 +380,25 @@ def test_pole_balance_failure(robot):
     assert np.all(traj["reward"][:, 0] == 1.0)  # upright pole: +1 per step
 
 
+@pytest.mark.parametrize("robot", envs.ROBOTS)
+def test_back_wall_stops_the_robot_walking_backwards(robot):
+    # Reference 3.1: the obstacle courses have a back wall at x = -4 (the published corridor);
+    # GoalWall and PoleBalance have none. MuJoCo C: the robot thrown backwards from x = -3.
+    def min_torso_x(task):
+        m = make(robot, task).mj_model
+        d = mujoco.MjData(m)
+        d.qpos[X_QPOS[robot]], d.qvel[X_QPOS[robot]] = -3.0, -4.0
+        xs = []
+        for _ in range(400):
+            mujoco.mj_step(m, d)
+            xs.append(d.xpos[make(robot, task).robot.body_ids[0], 0])
+        return min(xs)
+
+    for task in ("hurdles", "gaps"):
+        assert -4.0 < min_torso_x(task) < -3.8, task  # the torso capsule (r 0.07) at the wall
+    assert min_torso_x("pole_balance") < -4.5
+
+
 @pytest.mark.parametrize("robot", robots("goal_wall"))
 def test_goal_wall_hits(robot):
     _, (_, _, traj) = scripted(robot, "goal_wall")

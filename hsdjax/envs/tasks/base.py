@@ -98,7 +98,7 @@ class TaskEnv(RobotEnv):
 
     name: str = ""
     extra_layout: tuple[tuple[str, int], ...] = ()
-    walls: bool = True  # the corridor's side and back walls (only the humanoid can reach them)
+    walls: bool = True  # the corridor: side walls (Humanoid; the Walker is planar), back wall
 
     def __init__(self, robot: Robot, config: TaskConfig):
         config.validate()
@@ -135,10 +135,10 @@ class TaskEnv(RobotEnv):
     # -- scene helpers ---------------------------------------------------------------------------
 
     def scene_spec(self, robot: Robot) -> mujoco.MjSpec:
-        """The task's scene, uncompiled: the robot's XML, the corridor walls (Humanoid), `build`."""
+        """The task's scene, uncompiled: the robot's XML, the corridor walls, `build`."""
         spec = mujoco.MjSpec.from_file(str(robot.xml))
         spec.modelname = f"{robot.name}_{self.name}"
-        if self.walls and robot.name == "humanoid":
+        if self.walls:
             self._add_walls(spec, robot.name)
         self.build(spec, robot)
         return spec
@@ -149,11 +149,11 @@ class TaskEnv(RobotEnv):
             spec.geom(name).contype = spec.geom(name).contype | WALL_BIT
         w = CORRIDOR_HALF_WIDTH
         # A plane collides along its local z; these rotations turn it to face into the corridor.
-        for name, pos, quat in (
-            ("wall_left", (0, w, 0), axis_quat((1, 0, 0), 90)),  # normal -y
-            ("wall_right", (0, -w, 0), axis_quat((1, 0, 0), -90)),  # normal +y
-            ("wall_back", (BACK_WALL_X, 0, 0), axis_quat((0, 1, 0), 90)),  # normal +x
-        ):
+        walls = [("wall_back", (BACK_WALL_X, 0, 0), axis_quat((0, 1, 0), 90))]  # normal +x
+        if robot_name != "walker":  # the planar Walker stays at y = 0: side walls would only cost
+            walls.append(("wall_left", (0, w, 0), axis_quat((1, 0, 0), 90)))  # normal -y
+            walls.append(("wall_right", (0, -w, 0), axis_quat((1, 0, 0), -90)))  # normal +y
+        for name, pos, quat in walls:
             spec.worldbody.add_geom(
                 name=name, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[100, 2, 0.1], pos=pos,
                 quat=quat, contype=0, conaffinity=WALL_BIT, rgba=[1, 1, 1, 0],

@@ -72,6 +72,7 @@ class NoCourse:
 
 class GoalWall(TaskEnv):
     name = "goal_wall"
+    walls = False  # the published task has no corridor (only the obstacle courses do)
 
     def __init__(self, robot, config):
         self.planar = robot.name == "walker"
@@ -113,7 +114,7 @@ class GoalWall(TaskEnv):
             quat=axis_quat((0, 1, 0), -90),  # the plane's normal (local z) faces -x
             contype=0, conaffinity=0, rgba=[0.5, 0.5, 0.6, 1],
         )  # fmt: skip
-        # The ball meets world geoms (floor, wall, corridor walls) only through these pairs.
+        # The ball meets world geoms (the floor, the wall) only through these pairs.
         spec.add_exclude(bodyname1="world", bodyname2="ball")
         slide, spin, roll = BALL_FRICTION
         spec.add_pair(

@@ -52,6 +52,7 @@ class NoCourse:
 
 class PoleBalance(TaskEnv):
     name = "pole_balance"
+    walls = False  # the published task has no corridor (only the obstacle courses do)
 
     def __init__(self, robot, config):
         self.planar = robot.name == "walker"
