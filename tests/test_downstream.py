@@ -114,10 +114,18 @@ def test_bandit_window_by_hand():
     mean, count = w.means(3)  # slots: (2, 1.0) was overwritten by the fifth entry
     np.testing.assert_array_equal(count, [1, 2, 1])
     np.testing.assert_allclose(mean, [3.0, 6.0, -1.0])
+    # best_action() of the published bandit: sum / (count + 1): 3/2, 12/3, -1/2.
     assert int(w.best_arm(jnp.ones(3))) == 1
     assert int(w.best_arm(jnp.array([1.0, 0.0, 1.0]))) == 0  # arm 1 not allowed
-    # An empty window falls back to the first allowed arm.
+    # An empty window: every arm scores 0, the first allowed one is taken.
     assert int(BanditWindow.empty(4).best_arm(jnp.array([0.0, 0.0, 1.0]))) == 2
+    # The shrinkage decides: one return of 5 (5/2) loses to ten of 4 (40/11); an unseen arm (0)
+    # beats arms whose episodes all fell (-1/2, -0.5/2).
+    w = BanditWindow.empty(16).add(jnp.ones(11, bool), jnp.array([0] + [1] * 10),
+                                   jnp.array([5.0] + [4.0] * 10))  # fmt: skip
+    assert int(w.best_arm(jnp.ones(2))) == 1
+    w = BanditWindow.empty(4).add(jnp.ones(2, bool), jnp.array([0, 1]), jnp.array([-1.0, -0.5]))
+    assert int(w.best_arm(jnp.ones(3))) == 2
 
 
 def test_bandit_evaluates_its_best_arm(skill_dir):
@@ -131,7 +139,7 @@ def test_bandit_evaluates_its_best_arm(skill_dir):
     )
     agent = types.SimpleNamespace(allowed=jnp.ones(31), uniform=jnp.float32(1))
     ts = types.SimpleNamespace(bandit=window, agent=agent)
-    np.testing.assert_array_equal(trainer.eval_allowed(ts), np.eye(31)[4])  # mean 4 > 3
+    np.testing.assert_array_equal(trainer.eval_allowed(ts), np.eye(31)[4])  # 8/3 > 3/2
     # A run whose F was not uniform in training (HSD-3, SD) evaluates its own goal spaces.
     ts.agent = types.SimpleNamespace(allowed=jnp.ones(31), uniform=jnp.float32(0))
     np.testing.assert_array_equal(trainer.eval_allowed(ts), np.ones(31))

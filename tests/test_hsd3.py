@@ -310,6 +310,37 @@ def test_td_target_with_fixed_critic(agent, state):
     np.testing.assert_array_equal(y[3::4], np.asarray(batch.reward)[3::4])  # terminal: r only
 
 
+def test_bandit_bootstraps_and_trains_its_own_goal_space(agent, state, update):
+    # HSD-Bandit (uniform F): the published hsdb agent's target is r + disc (1 - term)
+    # (min Q(s', F, g'^F) - alpha_c[F] lp_F) with the transition's own F, not an average over F.
+    target = jax.tree.map(jnp.array, state.target_critic_params)
+    target["params"]["twin"]["towers"]["out"]["bias"] = jnp.array([[3.0], [5.0]])
+    alpha_c = np.linspace(0.5, 1.5, agent.num_subsets).astype(np.float32)
+    s = state.replace(target_critic_params=target, log_alpha_c=jnp.log(alpha_c),
+                      log_alpha_d=jnp.log(0.7), uniform=jnp.ones((), jnp.float32))  # fmt: skip
+    batch = _batch(jax.random.key(1))
+    key = jax.random.key(2)
+    y = np.asarray(jax.jit(agent.td_target)(s, batch, key))
+    mean, log_std = agent.subgoal_policy.apply(s.policy_params["subgoal"], batch.next_obs)
+    _, lp = hsd3.sample_subgoals(key, mean, log_std, agent.masks)
+    f = np.asarray(batch.action_subset)
+    assert len(set(f.tolist())) > 3  # the rows have different goal spaces
+    own = np.take_along_axis(np.asarray(lp), f[:, None], axis=1)[:, 0]
+    value = 3.0 - alpha_c[f] * own
+    expected = (
+        np.asarray(batch.reward)
+        + np.asarray(batch.discount) * (1.0 - np.asarray(batch.terminal)) * value
+    )
+    np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4)
+    # The update trains only the batch's goal spaces' temperatures; pi_f and alpha_d stay.
+    s2, metrics = update(s, batch, jax.random.key(3))
+    moved = np.asarray(s2.log_alpha_c != s.log_alpha_c)
+    np.testing.assert_array_equal(moved, np.isin(np.arange(agent.num_subsets), f))
+    assert float(s2.log_alpha_d) == float(s.log_alpha_d)
+    jax.tree.map(np.testing.assert_array_equal, s2.policy_params["task"], s.policy_params["task"])
+    assert float(metrics["entropy_d"]) == 0.0  # one goal space per transition in the losses
+
+
 def test_updates_are_finite_move_params_and_temperatures(agent, state, update):
     s = state
     key = jax.random.key(10)
@@ -484,8 +515,9 @@ def test_uniform_task_choice_and_plain_critic():
     np.testing.assert_allclose(probs[:, [0, 4, 9]], 1 / 3, rtol=1e-6)
     subset, _ = bandit.act(s0.policy_params, obs, jax.random.key(2), False, allowed)
     assert set(np.unique(np.asarray(subset))) == {0, 4, 9}
-    s, metrics = jax.jit(bandit.update)(s0, _batch(jax.random.key(3)), jax.random.key(4))
-    assert float(metrics["entropy_d"]) == pytest.approx(math.log(3), rel=1e-5)
+    batch = _batch(jax.random.key(3))
+    batch = batch.replace(action_subset=jnp.array([0, 4, 9])[batch.action_subset % 3])
+    s, metrics = jax.jit(bandit.update)(s0, batch, jax.random.key(4))
     assert float(s.log_alpha_d) == float(s0.log_alpha_d)
     assert all(bool(jnp.isfinite(v)) for v in metrics.values())
     with pytest.raises(ValueError, match="task_choice='greedy'"):

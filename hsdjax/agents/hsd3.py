@@ -50,12 +50,13 @@ Where the sources differ, and what is done here:
   (pi_g) and 1e-4 (temperatures). The defaults follow the published config.
 
 The same agent runs the single-goal-space and bandit variants (reference 5.2, 5.3): SD is
-``allowed`` = one goal space (then p_F = 1, H = 0 and log N_allowed = 0, so the losses reduce to
-a plain continuous SAC on g with temperature alpha_c[F]: pi_f's logits are masked, so neither it
-nor alpha_d gets a gradient); HSD-Bandit is ``HSD3State.uniform`` = 1 (F uniform over the allowed
-goal spaces in acting and in the exact expectation, pi_f and alpha_d unused). Both are data in the
-state, not compile-time switches, so HSD-3, SD and HSD-Bandit runs share one compiled program.
-The training loop picks F at evaluation for the bandit.
+``allowed`` = one goal space (then p_F = 1, H = 0 and log N_allowed = 0, so the losses reduce to a
+plain continuous SAC on g with temperature alpha_c[F]: pi_f's logits are masked, so neither it nor
+alpha_d gets a gradient); HSD-Bandit is ``HSD3State.uniform`` = 1 (F uniform over the allowed goal
+spaces in acting; in the losses p_F is one-hot on the transition's own F, as in the published hsdb
+agent, so each transition is a plain continuous SAC step of its F's head, and pi_f and alpha_d are
+unused). Both are data in the state, not compile-time switches, so HSD-3, SD and HSD-Bandit runs
+share one compiled program. The training loop picks F at evaluation for the bandit.
 
 Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = polyak 0.995), as in
 ``sac.py``. ``terminal = 1`` means: do not bootstrap (the training loop sets it when the option's
@@ -643,12 +644,28 @@ class HSD3:
 
     # -- losses ----------------------------------------------------------------------------------
 
+    def _loss_logits(self, logits: Array, subset: Array, state) -> Array:
+        """The discrete distribution the losses take the expectation under: pi_f's, or for
+        HSD-Bandit (``state.uniform``) the transition's own goal space F (one-hot): the bandit
+        holds one F for a whole evaluation episode, so, as in the published agent (hsdb), each
+        transition bootstraps with and trains the head of its own F, not an average over heads."""
+        own = jnp.where(jnp.arange(self.num_subsets) == subset[..., None], 0.0, DISALLOWED_LOGIT)
+        return jnp.where(jnp.asarray(self._uniform(state.uniform)) > 0, own, logits)
+
+    def _loss_log_n(self, state) -> Array:
+        """log N_allowed of the losses' entropy term; 0 for HSD-Bandit (one F per transition)."""
+        log_n = self.log_num_choices(state.allowed)
+        return jnp.where(jnp.asarray(self._uniform(state.uniform)) > 0, 0.0, log_n)
+
     def _all_subsets(
-        self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array, state
-    ):
-        """pi_f logits (B, N), per-head goals/log-probs (B, N, n)/(B, N) and Q (K, B, N) at time 0
-        for every goal space F (the full expectation over the discrete choice)."""
+        self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array, state,
+        subset: Array,
+    ):  # fmt: skip
+        """The losses' logits (B, N) (``_loss_logits``), per-head goals/log-probs (B, N, n)/(B, N)
+        and Q (K, B, N) at time 0 for every goal space F (the full expectation over F); ``subset``
+        (B,) is the transitions' F."""
         logits = self.task_logits(policy_params, obs, state.allowed, state.uniform)
+        logits = self._loss_logits(logits, subset, state)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         goals, log_prob_c = sample_subgoals(key, mean, log_std, self.masks)
         q = all_subsets_q(
@@ -660,8 +677,9 @@ class HSD3:
         """Critic target y (B,) with g^F ~ pi_g(s') drawn with ``key`` and the target critic."""
         batch = as_batch(batch)
         logits, _, log_prob_c, q = self._all_subsets(
-            state.policy_params, state.target_critic_params, batch.next_obs, key, state
-        )
+            state.policy_params, state.target_critic_params, batch.next_obs, key, state,
+            batch.action_subset,
+        )  # fmt: skip
         return critic_target(
             batch.reward.astype(jnp.float32),
             batch.discount.astype(jnp.float32),
@@ -671,7 +689,7 @@ class HSD3:
             log_prob_c,
             jnp.exp(state.log_alpha_c),
             jnp.exp(state.log_alpha_d),
-            self.log_num_choices(state.allowed),
+            self._loss_log_n(state),
         )
 
     def update(
@@ -687,7 +705,7 @@ class HSD3:
         alpha_c = jnp.exp(state.log_alpha_c)
         alpha_d = jnp.exp(state.log_alpha_d)
         target = self.td_target(state, batch, k_target)
-        log_n = self.log_num_choices(state.allowed)
+        log_n = self._loss_log_n(state)
         onehot = jax.nn.one_hot(batch.action_subset, self.num_subsets, dtype=jnp.float32)
         goal = jnp.where(self.masks[batch.action_subset] > 0, batch.action_goal, 0.0)
 
@@ -701,7 +719,7 @@ class HSD3:
 
         def actor_objective(params: PyTree) -> tuple[Array, tuple[Array, Array]]:
             logits, _, log_prob_c, q_pi = self._all_subsets(
-                params, critic_params, batch.obs, k_actor, state
+                params, critic_params, batch.obs, k_actor, state, batch.action_subset
             )
             loss = actor_loss(logits, q_pi, log_prob_c, alpha_c, alpha_d, log_n)
             return loss, (logits, log_prob_c)
@@ -715,7 +733,7 @@ class HSD3:
         def temperature_objective(log_alpha: dict[str, Array]) -> tuple[Array, tuple]:
             loss_c = alpha_c_loss(log_alpha["c"], probs, log_prob_c, self.target_entropy_c)
             # target_d = factor * log(number of allowed goal spaces): target_entropy_d for all N.
-            target_d = self.config.target_entropy_factor_d * log_n
+            target_d = self.config.target_entropy_factor_d * self.log_num_choices(state.allowed)
             loss_d = alpha_d_loss(log_alpha["d"], entropy_d, target_d)
             loss_d = (1.0 - state.uniform) * loss_d  # no discrete policy: alpha_d stays put
             return loss_c + loss_d, (loss_c, loss_d)

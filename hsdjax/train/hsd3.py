@@ -292,12 +292,12 @@ class BanditWindow:
         return jnp.sum(onehot * self.value[:, None], axis=0) / jnp.maximum(count, 1.0), count
 
     def best_arm(self, allowed: Array) -> Array:
-        """The allowed arm with the highest windowed mean (`best_action()`); arms never seen
-        rank last; with an empty window, the first allowed arm."""
+        """The allowed arm with the highest sum / (count + 1) of its windowed returns, as the
+        published sliding-window bandit's `best_action()`: means shrunk towards 0 by one phantom
+        zero return, so an arm never seen scores 0; ties (an empty window) go to the first."""
         mean, count = self.means(allowed.shape[0])
-        score = jnp.where((count > 0) & (allowed > 0), mean, -jnp.inf)
-        first_allowed = jnp.argmax(allowed > 0)
-        return jnp.where(jnp.any(jnp.isfinite(score)), jnp.argmax(score), first_allowed)
+        score = jnp.where(allowed > 0, mean * count / (count + 1.0), -jnp.inf)
+        return jnp.argmax(score)
 
 
 @struct.dataclass
@@ -426,7 +426,9 @@ class HSD3Trainer(SingleRunTrainer):
         return HSD3TrainState(
             agent=self.agent.init(k_agent, allowed, uniform),
             skill_params=jax.tree.map(jnp.asarray, self.skill.params),
-            replay=replay.init(self.transition_example(), cfg.buffer_size, storage),
+            replay=replay.init(
+                self.transition_example(), cfg.buffer_size, storage, keep_float32=("discount",)
+            ),
             envs=env_states,
             option=self.empty_option(env_states),
             buffer=OptionBuffer(
