@@ -17,6 +17,7 @@ buffer of Table 3.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -63,6 +64,27 @@ def _stored_dtype(dtype: Any, storage_dtype: jnp.dtype) -> jnp.dtype:
     return storage_dtype if jnp.issubdtype(dtype, jnp.floating) else jnp.dtype(dtype)
 
 
+def _stored_dtypes(example: PyTree, storage_dtype: Any, keep_float32: tuple[str, ...]) -> PyTree:
+    """The stored dtype of every leaf of ``example``: ``storage_dtype`` for floating leaves but
+    those under the top-level entries named in ``keep_float32``, their own dtype otherwise."""
+    dtype = _check_storage_dtype(storage_dtype)
+    keep_float32 = tuple(keep_float32)
+    if keep_float32:
+        names = set(example) if isinstance(example, Mapping) else set()
+        if unknown := sorted(set(keep_float32) - names):
+            raise ValueError(f"keep_float32 names {unknown}, not entries of the transition "
+                             f"(entries: {sorted(names)})")  # fmt: skip
+
+    def stored(path, x):
+        leaf_dtype = _shape_dtype(x)[1]
+        exact = path and getattr(path[0], "key", None) in keep_float32
+        if exact and jnp.issubdtype(leaf_dtype, jnp.floating):
+            return jnp.dtype(jnp.float32)
+        return _stored_dtype(leaf_dtype, dtype)
+
+    return jax.tree_util.tree_map_with_path(stored, example)
+
+
 def _shape_dtype(x: Any) -> tuple[tuple[int, ...], jnp.dtype]:
     """Shape and dtype of an array, a jax.ShapeDtypeStruct or a Python scalar (as JAX sees it)."""
     if not (hasattr(x, "shape") and hasattr(x, "dtype")):
@@ -71,24 +93,28 @@ def _shape_dtype(x: Any) -> tuple[tuple[int, ...], jnp.dtype]:
 
 
 def init(
-    example_transition: PyTree, capacity: int, storage_dtype: Any = jnp.float32
+    example_transition: PyTree,
+    capacity: int,
+    storage_dtype: Any = jnp.float32,
+    keep_float32: tuple[str, ...] = (),
 ) -> ReplayState:
     """Allocate a zero-filled buffer shaped like ``example_transition`` (one transition, no batch).
 
-    Floating leaves are stored as ``storage_dtype`` (float32 or bfloat16); others keep their dtype.
+    Floating leaves are stored as ``storage_dtype`` (float32 or bfloat16), except the entries of
+    a dict transition named in ``keep_float32`` (e.g. a bootstrap discount: bfloat16 stores 0.99
+    as 0.98828, a horizon of 85 steps instead of 100); others keep their dtype.
     """
     capacity = _check_positive_int("capacity", capacity)
-    dtype = _check_storage_dtype(storage_dtype)
+    dtypes = _stored_dtypes(example_transition, storage_dtype, keep_float32)
     leaves = jax.tree.leaves(example_transition)
     if not leaves:
         raise ValueError("example_transition has no array leaves")
 
-    def alloc(x: Any) -> Array:
-        shape, leaf_dtype = _shape_dtype(x)
-        return jnp.zeros((capacity, *shape), _stored_dtype(leaf_dtype, dtype))
+    def alloc(x: Any, dtype: jnp.dtype) -> Array:
+        return jnp.zeros((capacity, *_shape_dtype(x)[0]), dtype)
 
     return ReplayState(
-        data=jax.tree.map(alloc, example_transition),
+        data=jax.tree.map(alloc, example_transition, dtypes),
         insert_pos=jnp.zeros((), jnp.int32),
         size=jnp.zeros((), jnp.int32),
     )
@@ -163,11 +189,13 @@ def sample(state: ReplayState, key: Array, batch_size: int) -> PyTree:
     return jax.tree.map(take, state.data)
 
 
-def bytes_per_transition(example: PyTree, storage_dtype: Any = jnp.float32) -> int:
-    """Bytes one transition takes in a buffer made by ``init(example, capacity, storage_dtype)``."""
-    dtype = _check_storage_dtype(storage_dtype)
-    total = 0
-    for x in jax.tree.leaves(example):
-        shape, leaf_dtype = _shape_dtype(x)
-        total += int(np.prod(shape)) * _stored_dtype(leaf_dtype, dtype).itemsize
-    return total
+def bytes_per_transition(
+    example: PyTree, storage_dtype: Any = jnp.float32, keep_float32: tuple[str, ...] = ()
+) -> int:
+    """Bytes one transition takes in a buffer made by ``init(example, capacity, storage_dtype,
+    keep_float32)``."""
+    dtypes = jax.tree.leaves(_stored_dtypes(example, storage_dtype, keep_float32))
+    return sum(
+        int(np.prod(_shape_dtype(x)[0])) * d.itemsize
+        for x, d in zip(jax.tree.leaves(example), dtypes, strict=True)
+    )

@@ -92,6 +92,20 @@ def test_bf16_storage_halves_float_bytes():
     assert s16.data["flag"].nbytes == s32.data["flag"].nbytes
 
 
+def test_keep_float32_entries_survive_bf16_storage_exactly():
+    ex = {"obs": jnp.zeros((3,)), "discount": jnp.zeros(()), "i": jnp.zeros((), jnp.int32)}
+    s = replay.init(ex, 4, jnp.bfloat16, keep_float32=("discount",))
+    assert s.data["obs"].dtype == jnp.bfloat16 and s.data["discount"].dtype == jnp.float32
+    assert replay.bytes_per_transition(ex, jnp.bfloat16, ("discount",)) == 3 * 2 + 4 + 4
+    gamma = np.float32(0.99) ** np.arange(1, 5, dtype=np.float32)  # gamma^(k+1), dense updates
+    batch = {"obs": jnp.ones((4, 3)), "discount": jnp.asarray(gamma), "i": jnp.arange(4)}
+    s = add(s, batch)
+    np.testing.assert_array_equal(np.asarray(s.data["discount"]), gamma)  # bit for bit
+    assert float(jnp.asarray(0.99, jnp.bfloat16)) == 0.98828125  # the rounding it avoids
+    with pytest.raises(ValueError, match=r"keep_float32 names \['gamma'\].*'discount'"):
+        replay.init(ex, 4, jnp.bfloat16, keep_float32=("gamma",))
+
+
 def test_walker_bytes_per_transition_matches_docstring():
     walker = {
         "obs": jnp.zeros((73,)),
