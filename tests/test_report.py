@@ -10,9 +10,9 @@ from hsdjax.train.report import report
 E = 2  # evaluation episodes per run: only the lists' shape matters to the report
 
 
-def write_run(d, method, runs, evals, robot="walker", task="hurdles", score=None):
+def write_run(d, method, runs, evals, robot="walker", task="hurdles", score=None, run=None):
     """runs: [(seed, goal_space)]; evals: [(samples, [return_mean per run])]; score: a function
-    of the return giving score_mean (default: return / 100)."""
+    of the return giving score_mean (default: return / 100); run: config.json's per-run config."""
     d.mkdir(parents=True)
     cfg = {
         "robot": robot,
@@ -20,6 +20,8 @@ def write_run(d, method, runs, evals, robot="walker", task="hurdles", score=None
         "method": method,
         "runs": [{"seed": s, "goal_space": g} for s, g in runs],
     }
+    if run is not None:
+        cfg["run"] = run
     (d / "config.json").write_text(json.dumps(cfg))
     lines = []
     for it, (samples, rets) in enumerate(evals):
@@ -233,3 +235,24 @@ def test_curves_png(tmp_path):
     data = res["curves"].read_bytes()
     assert res["curves"] == tmp_path / "out" / "curves.png"
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_only_one_experiment_and_each_seed_once_pool(tmp_path):
+    base = {"preset": "parallel", "forward_bonus": 0.0, "iterations": 100, "seed": 0}
+    evals = [(1000, [1.0, 2.0])]
+    write_run(tmp_path / "a" / "plain", "sac", seeds(0, 1), evals, run=base)
+    # Longer (iterations) and other seeds: the same experiment, pooled.
+    write_run(tmp_path / "a" / "more", "sac", seeds(2, 3), evals, run={**base, "iterations": 500})
+    s = report([tmp_path / "a"], tmp_path / "out", plot=False)
+    assert s["groups"] == 1 and summary_of(tmp_path / "out")["walker"]["hurdles"]["sac"]["n"] == 4
+    # Forward shaping is another experiment: pooling it with the unshaped runs is refused.
+    write_run(tmp_path / "b" / "plain", "sac", seeds(0, 1), evals, run=base)
+    write_run(tmp_path / "b" / "shaped", "sac", seeds(2, 3), evals,
+              run={**base, "forward_bonus": 0.5})  # fmt: skip
+    with pytest.raises(ValueError, match=r"walker/hurdles/sac: .*\['forward_bonus'\] differ"):
+        report([tmp_path / "b"], tmp_path / "out_b", plot=False)
+    # A copied run directory would count its seeds twice.
+    write_run(tmp_path / "c" / "run", "sac", seeds(0, 1), evals, run=base)
+    write_run(tmp_path / "c" / "copy", "sac", seeds(0, 1), evals, run=base)
+    with pytest.raises(ValueError, match="seed 0 is in both"):
+        report([tmp_path / "c"], tmp_path / "out_c", plot=False)

@@ -4,7 +4,8 @@ Reads run directories, found recursively under the given paths: `config.json` (r
 method, and `runs`: one {"seed", "goal_space"} per vmapped run) and `evaluations.jsonl` (one
 evaluation per line; `<metric>_mean` has one value per run, `samples` counts steps per run).
 `report(paths, out_dir)` pools the seeds of each (robot, task, method), across directories
-too (on the evaluation `samples` they all have), and writes to out_dir:
+too (on the evaluation `samples` they all have; directories of one group must hold the same
+experiment, `NOT_EXPERIMENT` aside, and each seed once), and writes to out_dir:
 - `table.md`: final mean ± std (n seeds) per method and task, the best per task in bold, and
   per task the SD* sweep (every goal space; the best one is what SD* reports);
 - `curves.png`: mean ± 1 std against samples, one panel per (robot, task);
@@ -24,6 +25,10 @@ from pathlib import Path
 import numpy as np
 
 METHODS = {"hsd3": "HSD-3", "sd": "SD", "sd_star": "SD*", "hsd_bandit": "HSD-Bandit", "sac": "SAC"}
+# Per-run config fields (config.json's "run") that do not change what is learned: runs differing
+# only in these pool; any other difference (a preset value, forward shaping, env overrides) is a
+# different experiment and is an error to pool.
+NOT_EXPERIMENT = ("iterations", "chunk_iterations", "eval_every", "seed")
 METRICS = ("return", "score")
 _LISTS = ("return_mean", "score_mean", "return", "score")
 
@@ -82,6 +87,7 @@ def _read_run(run_dir: Path, metric: str) -> dict | None:
         "method": method,
         "seeds": seeds,
         "spaces": spaces,
+        "experiment": {k: v for k, v in (cfg.get("run") or {}).items() if k not in NOT_EXPERIMENT},
         "samples": np.array([r[0] for r in rows]),
         "values": np.stack([r[1] for r in rows]),
     }
@@ -118,6 +124,28 @@ def _pool(key: tuple, segs: list[tuple], at_samples: float | None) -> dict:
             "std": [_f(s) for s in std],
         },
     }
+
+
+def _check_poolable(key: tuple, segs: list[tuple], experiment: dict[Path, dict]) -> None:
+    """The directories of one (robot, task, method) group must hold one experiment, and each
+    seed once: pooled otherwise, a shaped and an unshaped SAC, or a run and its copy, would
+    make one row."""
+    name = "/".join(map(str, key[:3]))
+    first_dir, first = segs[0][0], experiment[segs[0][0]]
+    for d, *_ in segs[1:]:
+        if (other := experiment[d]) != first:
+            fields = sorted(k for k in first.keys() | other.keys() if first.get(k) != other.get(k))
+            raise ValueError(
+                f"{name}: {first_dir} and {d} are different experiments (config fields "
+                f"{fields} differ), so their seeds cannot be pooled; report them separately"
+            )
+    seen: dict = {}
+    for d, *_, seeds in segs:
+        for seed in seeds:
+            if seed in seen:
+                raise ValueError(f"{name}: seed {seed} is in both {seen[seed]} and {d}: one run "
+                                 "would count twice (a copied directory?)")  # fmt: skip
+            seen[seed] = d
 
 
 def _rank(stats: dict) -> float:
@@ -266,6 +294,9 @@ def report(
             segs.setdefault((r["robot"], r["task"], r["method"], gs), []).append(
                 (r["dir"], r["samples"], r["values"][:, cols], [r["seeds"][i] for i in cols])
             )
+    experiment = {r["dir"]: r["experiment"] for r in runs}
+    for key, group in segs.items():
+        _check_poolable(key, group, experiment)
     results: dict[str, dict[str, dict[str, dict]]] = {}
     sweep: dict[str, dict[str, list[dict]]] = {}
     for key, group in segs.items():
