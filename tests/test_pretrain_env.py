@@ -370,6 +370,8 @@ def test_resample_prob_override_ends_goals():
         dones.append(np_(s.done))
         np.testing.assert_array_equal(np_(s.terminal), 0)
         np.testing.assert_array_equal(np_(s.reset), 0)
+        # Far goals, no fall, no timeout: a goal that ended was cut short by the resample alone.
+        np.testing.assert_array_equal(np_(s.info["cut_short"]), np_(s.done))
         s = edit(s, target=far_goal("walker", s)[0], mask=mask)
     assert np.mean(dones) > 0.9
 

@@ -8,6 +8,7 @@ checkpoints at 3 and 6), and the same run split in two: 3 iterations, then resum
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -544,3 +545,13 @@ def test_run_logger(tmp_path, capsys):
     quiet.log({"iteration": 1}, 1, 2)
     quiet.close()
     assert capsys.readouterr().out == ""
+
+
+def test_evaluation_goals_are_never_cut_short_by_chance():
+    # Table 3's Humanoid resamples goals at random in training (0.01 a step); the evaluation of
+    # success must let every goal run to the end (reached, the horizon, or a fall).
+    trainer = make_pretrain(preset("humanoid", "smoke"))
+    assert trainer.env.config.resample_prob == 0.01
+    assert trainer.eval_env.config.resample_prob == 0.0
+    assert trainer.eval_env.config == dataclasses.replace(trainer.env.config, resample_prob=0.0)
+    assert trainer.eval_env.model is trainer.env.model  # the same compiled scene

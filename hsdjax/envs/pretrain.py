@@ -176,6 +176,7 @@ class PretrainEnv(RobotEnv):
         timeout = goal.steps + 1 >= cfg.horizon
         resampled = jax.random.uniform(k_resample) < cfg.resample_prob
         goal_done = reached | timeout | resampled | invalid
+        cut_short = resampled & ~(reached | timeout | invalid)  # ended by chance alone
         reset = invalid | (goal_done & (goal.count >= cfg.reset_interval))
         next_obs = self.observe(data, features, goal)
 
@@ -204,11 +205,15 @@ class PretrainEnv(RobotEnv):
             init_used=state.init_used | reset,
             steps=jnp.where(reset, 0, state.steps + 1),
             key=key,
-            info=self._info(goal, after, reached, fallen, ~physics_ok),
+            info=self._info(goal, after, reached, fallen, ~physics_ok, cut_short),
         )
 
-    def _info(self, goal: Goal, distance, reached, fallen, physics_error) -> dict[str, jax.Array]:
-        """Per-step diagnostics about the goal that the last action pursued."""
+    def _info(
+        self, goal: Goal, distance, reached, fallen, physics_error, cut_short=False
+    ) -> dict[str, jax.Array]:
+        """Per-step diagnostics about the goal that the last action pursued. `cut_short`: the
+        goal ended only by the random resample (`resample_prob`), not reached, timed out or
+        failed: the controllability estimate bootstraps through it, as published."""
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return {
             "goal_space": goal.subset,
@@ -216,4 +221,5 @@ class PretrainEnv(RobotEnv):
             "reached": f(reached),
             "fallen": f(fallen),
             "physics_error": f(physics_error),
+            "cut_short": f(cut_short),
         }

@@ -13,6 +13,7 @@ deterministic evaluation giving success rate and final distance per goal space.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import json
@@ -368,7 +369,9 @@ class Pretrainer:
                 "next_obs": policy_input(nxt.next_obs),
                 "terminal": nxt.terminal,
                 "reached": nxt.info["reached"],
-                "goal_done": nxt.done,
+                # A goal cut short by the random resample could still have been reached: R
+                # bootstraps through it (published: RandomReset is not a LastStepOfTask).
+                "goal_done": nxt.done * (1.0 - nxt.info["cut_short"]),
                 "goal_features": states.obs.goal_features,
             }
             nxt = jax.lax.cond(
@@ -526,13 +529,22 @@ class Pretrainer:
 
         return jax.vmap(per_space)(masks, jax.random.split(k_goal, masks.shape[0]))
 
+    @functools.cached_property
+    def eval_env(self) -> envs_lib.PretrainEnv:
+        """The training environment without the random goal resample: an evaluation goal ends
+        only when reached, at the horizon or in a fall, never by chance (Table 3's Humanoid
+        resamples with probability 0.01 a step, which would end half of the 72-step goals)."""
+        env = copy.copy(self.env)
+        env.config = dataclasses.replace(env.config, resample_prob=0.0)
+        return env
+
     def evaluate(self, actor_params) -> dict[str, Array]:
         """Deterministic skill, `eval_envs_per_space` goals per goal space, fixed seeds.
 
         Each episode draws one goal in its goal space and runs until that goal ends (reached,
         horizon, or a fall). Returns per goal space the success rate and the mean final distance.
         """
-        cfg, env = self.config, self.env
+        cfg, env = self.config, self.eval_env
         masks = env.goal_space.subsets
         k = cfg.eval_envs_per_space
         spaces = jnp.repeat(jnp.arange(masks.shape[0]), k)
