@@ -13,7 +13,8 @@
 #     grep -q "all done" /tmp/open_work.log && break; done
 # Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has):
 #   1. Issue 4: every task against floor-only at 1,024 and 16,384 environments, one robot at one
-#      batch size per command (8 programs compiling at once: 16 did not finish in 200 s) (bench/).
+#      batch size per command (8 programs compiling at once: 16 did not finish in 200 s) (bench/),
+#      then 4,096 again (the target's size: the corridor walls changed after its last timing).
 #      First because each row is short (~3 min) and these rows are all issue 4 still lacks.
 #   2. Issue 5: HSD-3 against SAC on Walker Hurdles, Stairs and PoleBalance, 3 seeds each, with
 #      the committed CPU skill, STUDY_MIN (default 7) minutes per run (study/).
@@ -28,8 +29,8 @@ mkdir -p "$out/bench"
 step() { echo "== $(date +%T) $*"; "$@"; local rc=$?; echo "== $(date +%T) exit $rc"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 
-for robot in ${ROBOTS:-walker humanoid}; do
-  for envs in ${ENVS:-1024 16384}; do
+for envs in ${ENVS:-1024 16384 4096}; do
+  for robot in ${ROBOTS:-walker humanoid}; do
     step python3 benchmarks/task_throughput.py --robots "$robot" --envs "$envs" \
       ${TASK_ARGS:---jobs 8 --steps 50 --repeats 2} --out "$out/bench" \
       --name "task_throughput_${robot}_gpu_${envs}"
