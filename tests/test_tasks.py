@@ -385,13 +385,14 @@ def test_back_wall_stops_the_robot_walking_backwards(robot):
     # Reference 3.1: the obstacle courses have a back wall at x = -4 (the published corridor);
     # GoalWall and PoleBalance have none. MuJoCo C: the robot thrown backwards from x = -3.
     def min_torso_x(task):
-        m = make(robot, task).mj_model
+        env = make(robot, task)
+        m, torso = env.mj_model, env.robot.body_ids[0]
         d = mujoco.MjData(m)
         d.qpos[X_QPOS[robot]], d.qvel[X_QPOS[robot]] = -3.0, -4.0
         xs = []
         for _ in range(400):
             mujoco.mj_step(m, d)
-            xs.append(d.xpos[make(robot, task).robot.body_ids[0], 0])
+            xs.append(d.xpos[torso, 0])
         return min(xs)
 
     for task in ("hurdles", "gaps"):

@@ -572,6 +572,10 @@ class HSD3:
     def _uniform(self, uniform: bool | Array | None) -> bool | Array:
         return self.config.task_choice == "uniform" if uniform is None else uniform
 
+    def _is_uniform(self, uniform: bool | Array | None) -> Array:
+        """Whether F is uniform (HSD-Bandit), as a boolean array for ``jnp.where``."""
+        return jnp.asarray(self._uniform(uniform)) > 0
+
     def check_allowed(self, allowed: Array | None) -> Array:
         """``allowed`` as an (N,) float32 0/1 mask (all ones for None)."""
         if allowed is None:
@@ -595,7 +599,7 @@ class HSD3:
         them) where ``uniform`` (default from ``config.task_choice``)."""
         allowed = self.check_allowed(allowed) > 0
         logits = self.task_policy.apply(policy_params["task"], obs).astype(jnp.float32)
-        logits = jnp.where(jnp.asarray(self._uniform(uniform)) > 0, 0.0, logits)
+        logits = jnp.where(self._is_uniform(uniform), 0.0, logits)
         return jnp.where(allowed, logits, DISALLOWED_LOGIT)
 
     @staticmethod
@@ -650,12 +654,12 @@ class HSD3:
         holds one F for a whole evaluation episode, so, as in the published agent (hsdb), each
         transition bootstraps with and trains the head of its own F, not an average over heads."""
         own = jnp.where(jnp.arange(self.num_subsets) == subset[..., None], 0.0, DISALLOWED_LOGIT)
-        return jnp.where(jnp.asarray(self._uniform(state.uniform)) > 0, own, logits)
+        return jnp.where(self._is_uniform(state.uniform), own, logits)
 
     def _loss_log_n(self, state) -> Array:
         """log N_allowed of the losses' entropy term; 0 for HSD-Bandit (one F per transition)."""
         log_n = self.log_num_choices(state.allowed)
-        return jnp.where(jnp.asarray(self._uniform(state.uniform)) > 0, 0.0, log_n)
+        return jnp.where(self._is_uniform(state.uniform), 0.0, log_n)
 
     def _all_subsets(
         self, policy_params: PyTree, critic_params: PyTree, obs: Array, key: Array, state,
