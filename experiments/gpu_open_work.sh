@@ -11,15 +11,17 @@
 #     > /tmp/open_work.log 2>&1 &); while sleep 30; do tar czf $OUT/t.tgz -C /tmp \
 #     --exclude=checkpoints open_work open_work.log && mv $OUT/t.tgz $OUT/open_work.tgz; \
 #     grep -q "all done" /tmp/open_work.log && break; done
-# Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has):
-#   1. Issue 4: every task against floor-only at 1,024 and 16,384 environments, one robot at one
-#      batch size per command (8 programs compiling at once: 16 did not finish in 200 s) (bench/),
-#      then 4,096 again (the target's size: the corridor walls changed after its last timing).
-#      First because each row is short (~3 min) and these rows are all issue 4 still lacks.
-#   2. Issue 5: HSD-3 against SAC on Walker Hurdles, Stairs and PoleBalance, 3 seeds each, with
-#      the committed CPU skill, STUDY_MIN (default 7) minutes per run (study/).
+# Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has), in
+# the order that fits the most open evidence into one 30-minute session (~25 usable minutes):
+#   1. Issue 5: HSD-3 against SAC on Walker Hurdles, Stairs and PoleBalance, 3 seeds each, with
+#      the committed CPU skill, STUDY_MIN (default 7) minutes per run, all six at once (study/).
+#   2. Issue 4: every task against floor-only at 1,024 and 16,384 environments (ENVS), one robot
+#      at one batch size per command (8 programs compiling at once: 16 did not finish in 200 s),
+#      ~3 min per row (bench/).
 #   3. Issue 5: high-level samples/s with 1, 3 and 9 vmapped seeds at Table 5's one update per
 #      sample, and 9 seeds at a quarter of that (bench/).
+#   4. Issue 4: 4,096 environments again (RETIME_ENVS; the target's size: the corridor walls
+#      changed after its last timing).
 # ROBOTS, ENVS, HL_ARGS and TASK_ARGS shrink it for a check on a CPU, e.g. STUDY_MIN=1
 # TRAIN_PRESET=smoke HL_ARGS="--preset smoke --iterations 2 --skill-hidden 32" ROBOTS=walker
 # ENVS=8 TASK_ARGS="--tasks hurdles --jobs 2 --steps 4 --repeats 1".
@@ -29,21 +31,30 @@ mkdir -p "$out/bench"
 step() { echo "== $(date +%T) $*"; "$@"; local rc=$?; echo "== $(date +%T) exit $rc"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 
-for envs in ${ENVS:-1024 16384 4096}; do
-  for robot in ${ROBOTS:-walker humanoid}; do
-    step python3 benchmarks/task_throughput.py --robots "$robot" --envs "$envs" \
-      ${TASK_ARGS:---jobs 8 --steps 50 --repeats 2} --out "$out/bench" \
-      --name "task_throughput_${robot}_gpu_${envs}"
+task_rows() {
+  for envs in "$@"; do
+    for robot in ${ROBOTS:-walker humanoid}; do
+      step python3 benchmarks/task_throughput.py --robots "$robot" --envs "$envs" \
+        ${TASK_ARGS:---jobs 8 --steps 50 --repeats 2} --out "$out/bench" \
+        --name "task_throughput_${robot}_gpu_${envs}"
+    done
   done
-done
-
-SKILLS=${SKILLS:-docs/results/walker_cpu_skill} TRAIN_ARGS=${TRAIN_ARGS:-"--eval-every 250"} \
-  step bash experiments/gpu_walker_short_study.sh "$out/study" "${STUDY_MIN:-7}"
-
+}
+study() {
+  SKILLS=${SKILLS:-docs/results/walker_cpu_skill} TRAIN_ARGS=${TRAIN_ARGS:-"--eval-every 250"} \
+    step bash experiments/gpu_walker_short_study.sh "$out/study" "${STUDY_MIN:-7}"
+}
 hl() {
   step python3 benchmarks/highlevel_throughput.py ${HL_ARGS:---iterations 40} \
     --out "$out/bench" "$@"
 }
-hl --seeds 1 3 9 --name highlevel_throughput_walker_gpu_factorized
-hl --seeds 9 --updates-per-iter 16 --name highlevel_throughput_walker_gpu_quarter_updates
+highlevel() {
+  hl --seeds 1 3 9 --name highlevel_throughput_walker_gpu_factorized
+  hl --seeds 9 --updates-per-iter 16 --name highlevel_throughput_walker_gpu_quarter_updates
+}
+
+study
+task_rows ${ENVS:-1024 16384}
+highlevel
+task_rows ${RETIME_ENVS:-4096}
 echo "== $(date +%T) all done"
