@@ -16,12 +16,14 @@
     <numeric name="max_contact_points" data="16"/>
   </custom>
 
+  <!-- The robot's geom defaults sit in class "walker", as the published scene scopes the
+       robot's own: the floor and the tasks' obstacles keep MuJoCo's default friction (1, 0.005, 0.0001),
+       and a contact takes the larger of its two geoms' frictions, so the feet slide at 1.0. -->
   <default>
     <joint damping="0.1" armature="0.01" limited="true" solimplimit="0 0.99 0.01"/>
-    <geom contype="1" conaffinity="0" friction="0.7 0.1 0.1"/>
     <motor ctrlrange="-1 1" ctrllimited="true"/>
     <default class="walker">
-      <geom type="capsule" rgba="0.7 0.5 0.3 1"/>
+      <geom type="capsule" contype="1" conaffinity="0" friction="0.7 0.1 0.1" rgba="0.7 0.5 0.3 1"/>
       <joint axis="0 -1 0"/>
     </default>
   </default>
