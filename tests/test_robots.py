@@ -104,7 +104,7 @@ def compiled(name):
     @jax.jit
     def control_step(d, ctrl):
         d, _ = env.physics_step(d, ctrl)
-        return d.qpos, d.qvel, physics.contact_forces(d)
+        return d.qpos, d.qvel, physics.contact_forces(d), d.xpos, robot.goal_features(d)
 
     return m_hi, forward, control_step
 
@@ -232,28 +232,32 @@ def test_humanoid_actuators_are_pd_servos():
 # -- goal features ------------------------------------------------------------------------------
 
 
+def walker_features_reference(m, d):
+    """z, x, pitch and the feet's (x, z) in the torso frame, from MjData (reference 1.2)."""
+    torso = body_id(m, "torso")
+    rot = d.xmat[torso].reshape(3, 3)
+
+    def foot(name):
+        return ((d.xpos[body_id(m, name)] - d.xpos[torso]) @ rot)[[0, 2]]
+
+    root = [d.qpos[joint_id(m, j)] for j in ("rootz", "rootx", "rooty")]
+    return np.concatenate([root, foot("left_foot"), foot("right_foot")])
+
+
 def test_walker_goal_features_match_mujoco_c():
     m = WALKER.mj_model
     d = mujoco.MjData(m)
     rng = np.random.default_rng(1)
-    torso, lfoot, rfoot = (body_id(m, b) for b in ("torso", "left_foot", "right_foot"))
+    torso = body_id(m, "torso")
     for _ in range(8):
         d.qpos[:] = m.qpos0 + rng.uniform(-0.6, 0.6, m.nq)
         d.qpos[1] += rng.uniform(-5, 5)
         mujoco.mj_kinematics(m, d)
-        rz_ = d.qpos[joint_id(m, "rootz")]
-        rx_ = d.qpos[joint_id(m, "rootx")]
-        ry_ = d.qpos[joint_id(m, "rooty")]
         # qpos of the root slides is the torso's world position.
-        np.testing.assert_allclose(d.xpos[torso][[0, 2]], [rx_, rz_], atol=1e-9)
-        rot = d.xmat[torso].reshape(3, 3)
-
-        def foot(b, rot=rot):
-            return ((d.xpos[b] - d.xpos[torso]) @ rot)[[0, 2]]
-
-        expected = np.concatenate([[rz_, rx_, ry_], foot(lfoot), foot(rfoot)])
+        root = [d.qpos[joint_id(m, j)] for j in ("rootx", "rootz")]
+        np.testing.assert_allclose(d.xpos[torso][[0, 2]], root, atol=1e-9)
         got = np.asarray(WALKER.goal_features(to_mjx(m, d)))
-        np.testing.assert_allclose(got, expected, atol=1e-5)
+        np.testing.assert_allclose(got, walker_features_reference(m, d), atol=1e-5)
 
 
 def random_quat(rng):
@@ -283,6 +287,12 @@ def humanoid_features_reference(m, d):
 
     head = [d.qpos[0], d.qpos[2], tz, sy]
     return np.concatenate([head, foot("left_foot"), foot("right_foot")]), sx
+
+
+def goal_features_reference(name, m, d):
+    if name == "walker":
+        return walker_features_reference(m, d)
+    return humanoid_features_reference(m, d)[0]
 
 
 def test_humanoid_goal_features_match_mujoco_c():
@@ -452,7 +462,9 @@ def test_reset_noise_distribution(name):
 
 @ROBOTS
 def test_control_step_matches_mujoco_c(name):
-    """One hsdjax control step == round(0.025 s / timestep) mj_step calls of MuJoCo C."""
+    """One hsdjax control step == round(0.025 s / timestep) mj_step calls of MuJoCo C, with body
+    poses of the new qpos: the published environments read features after dm_control's step,
+    whose mj_step1 recomputes positions (mj_step alone leaves them one substep behind)."""
     robot = get_robot(name)
     m = robot.mj_model
     _, _, control_step = compiled(name)
@@ -465,7 +477,8 @@ def test_control_step_matches_mujoco_c(name):
     airborne.ctrl[:] = rng.uniform(-1, 1, m.nu)
     for d in [airborne, *c_states(name, seed=7)]:
         mujoco.mj_forward(m, d)
-        qpos, qvel, cfrc = (np.asarray(x) for x in control_step(to_mjx(m, d), d.ctrl))
+        out = control_step(to_mjx(m, d), d.ctrl)
+        qpos, qvel, cfrc, xpos, features = (np.asarray(x) for x in out)
         d_c = copy.copy(d)
         for _ in range(n_sub):
             mujoco.mj_step(m, d_c)
@@ -474,4 +487,10 @@ def test_control_step_matches_mujoco_c(name):
         np.testing.assert_allclose(qvel, d_c.qvel, atol=2e-2)
         scale = max(np.abs(d_c.cfrc_ext).max(), 1.0)
         np.testing.assert_allclose(cfrc, d_c.cfrc_ext, atol=2e-2 * scale)
+        stale = np.abs(d_c.xpos - xpos).max()
+        mujoco.mj_kinematics(m, d_c)
+        np.testing.assert_allclose(xpos, d_c.xpos, atol=2e-3)
+        assert stale > 5 * np.abs(d_c.xpos - xpos).max()  # the step's poses are the new ones
+        reference = goal_features_reference(name, m, d_c)
+        np.testing.assert_allclose(wrap(features - reference), 0, atol=5e-3)
         assert np.abs(d_c.qpos - d.qpos).max() > 1e-3  # the state actually moved

@@ -1,7 +1,11 @@
 """The physics core shared by every environment: one control step of MJX, and contact forces.
 
 A control step is `substeps` calls of `mjx.step` (0.025 s for both robots) followed by the
-external contact forces that the proprioceptive observation needs. MuJoCo computes those in
+external contact forces that the proprioceptive observation needs, then a kinematics pass.
+`mjx.step` integrates after its forward pass, so without that pass the body poses (`xpos`,
+`xmat`: the feet in the goal features, a task's torso x, the pole's tilt) would be one 5 ms
+substep older than `qpos`; the published environments step with dm_control, which recomputes
+positions after every step. MuJoCo computes those in
 `mj_rnePostConstraint`, which also runs two passes over the body tree for accelerations and
 internal forces that nothing here reads; `external_contact_forces` computes only `cfrc_ext`, for a
 fraction of the cost (it is tested against MuJoCo C's `cfrc_ext`).
@@ -35,11 +39,13 @@ def control_step(
 ) -> tuple[mjx.Data, Any]:
     """One control step: `substeps` physics steps with a constant control, then `cfrc_ext`.
 
-    Returns the data (with `cfrc_ext` filled in, as after MuJoCo's `mj_rnePostConstraint`) and
-    the OR of `monitor` over the substeps (None without a monitor).
+    Returns the data and the OR of `monitor` over the substeps (None without a monitor). The
+    data holds `cfrc_ext` of the last substep's contacts, as after MuJoCo's
+    `mj_rnePostConstraint`, and body poses of the new `qpos`, as after `mj_kinematics`.
     """
     data, seen = physics_substeps(model, data, ctrl, substeps, monitor)
-    return with_contact_forces(model, data), seen
+    # cfrc_ext reads the last substep's contacts and subtree centres, which kinematics keeps.
+    return mjx.kinematics(model, with_contact_forces(model, data)), seen
 
 
 def with_contact_forces(model: mjx.Model, data: mjx.Data) -> mjx.Data:
