@@ -220,7 +220,7 @@ def omega(space: GoalSpace, s: jax.Array, features: tuple[int, ...]) -> jax.Arra
     if not features or len(set(features)) != len(features):
         raise ValueError(f"features must be a non-empty tuple of distinct indices, got {features}")
     for i in features:
-        if not isinstance(i, int | np.integer) or not 0 <= i < space.dim:
+        if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < space.dim:
             raise ValueError(
                 f"feature index {i!r} out of range: valid are 0..{space.dim - 1} "
                 f"for features {space.names}"

@@ -8,6 +8,9 @@ cache); each test edits the rows of a batch and takes one or a few steps.
 
 import functools
 import itertools
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -176,6 +179,15 @@ def assert_all_finite(tree):
 # -- API ------------------------------------------------------------------------------------------
 
 
+def test_import_hsdjax_alone_reaches_the_environments():
+    """The README's `import jax, hsdjax; hsdjax.envs.make(...)`, in a fresh interpreter."""
+    code = "import hsdjax; print(hsdjax.envs.make('walker').spec.action_size)"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "6"
+
+
 def test_registry_and_spec():
     assert set(envs.ROBOTS) == {"walker", "humanoid"}
     assert envs.TASKS[0] == "pretrain" and set(envs.TASKS[1:]) == set(envs.BENCHMARK_TASKS)
@@ -235,6 +247,11 @@ def test_reset_shapes_match_spec():
         (("walker",), {"subsets": (-1,)}, ["subsets"]),
         (("walker",), {"subsets": ()}, ["subsets"]),
         (("humanoid",), {"subsets": (0, 40)}, ["subsets", "40"]),
+        (("walker",), {"subsets": ("x",)}, ["subsets", "1=x", "5=height+x"]),
+        (("walker",), {"subsets": (True,)}, ["subsets"]),
+        (("walker",), {"horizon": True}, ["horizon"]),
+        (("walker",), {"horizon": 7.0}, ["horizon"]),
+        (("walker",), {"goal_threshold": float("inf")}, ["goal_threshold"]),
     ],
 )
 def test_bad_arguments_raise(args, kwargs, words):
@@ -242,6 +259,14 @@ def test_bad_arguments_raise(args, kwargs, words):
         envs.make(*args, **kwargs)
     for w in words:
         assert w in str(err.value)
+
+
+def test_numpy_integers_are_valid_arguments():
+    env = envs.make(
+        "walker", horizon=np.int64(50), reset_interval=np.int32(9), subsets=(np.int64(2),)
+    )
+    assert (env.config.horizon, env.config.reset_interval, env.config.subsets) == (50, 9, (2,))
+    assert all(type(v) is int for v in (env.config.horizon, *env.config.subsets))
 
 
 def test_wrong_action_shape_raises_at_trace_time():

@@ -21,9 +21,11 @@ terminal and every other transition bootstraps.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from hsdjax import goal_spaces as gs
@@ -56,15 +58,16 @@ class PretrainConfig:
             return PretrainConfig(ctrl_cost=0.01, resample_prob=0.0)
         return PretrainConfig(ctrl_cost=0.0, resample_prob=0.01)
 
-    def validate(self, num_subsets: int) -> None:
+    def validate(self, subset_labels: tuple[str, ...]) -> None:
+        """Raises ValueError naming the bad field; `subset_labels` are the robot's goal spaces."""
         checks = [
             ("ctrl_cost", self.ctrl_cost >= 0, "must be >= 0"),
-            ("horizon", isinstance(self.horizon, int) and self.horizon >= 1, "must be an int >= 1"),
-            ("goal_threshold", self.goal_threshold > 0, "must be > 0"),
+            ("horizon", _is_int(self.horizon) and self.horizon >= 1, "must be an int >= 1"),
+            ("goal_threshold", 0 < self.goal_threshold < np.inf, "must be finite and > 0"),
             ("resample_prob", 0 <= self.resample_prob < 1, "must be in [0, 1)"),
             (
                 "reset_interval",
-                isinstance(self.reset_interval, int) and self.reset_interval >= 1,
+                _is_int(self.reset_interval) and self.reset_interval >= 1,
                 "must be an int >= 1",
             ),
         ]
@@ -72,12 +75,18 @@ class PretrainConfig:
             if not ok:
                 raise ValueError(f"{name}={getattr(self, name)!r} {why}")
         if self.subsets is not None:
-            bad = [i for i in self.subsets if not (isinstance(i, int) and 0 <= i < num_subsets)]
+            n = len(subset_labels)
+            bad = [i for i in self.subsets if not (_is_int(i) and 0 <= i < n)]
             if bad or not self.subsets:
+                valid = ", ".join(f"{i}={label}" for i, label in enumerate(subset_labels))
                 raise ValueError(
                     f"subsets={self.subsets!r}: expected a non-empty tuple of goal-space indices "
-                    f"in [0, {num_subsets})"
+                    f"in [0, {n}): {valid}"
                 )
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
 
 
 @struct.dataclass
@@ -94,8 +103,16 @@ class PretrainEnv(RobotEnv):
         super().__init__(robot)
         self.goal_space = robot.goal_space
         masks = self.goal_space.subsets
-        config.validate(masks.shape[0])
-        self.config = config
+        config.validate(gs.subset_names(self.goal_space))
+        # numpy integers pass validation; plain ints keep the config JSON-serializable.
+        subsets = None if config.subsets is None else tuple(int(i) for i in config.subsets)
+        self.config = dataclasses.replace(
+            config,
+            horizon=int(config.horizon),
+            reset_interval=int(config.reset_interval),
+            subsets=subsets,
+        )
+        config = self.config
         allowed = range(masks.shape[0]) if config.subsets is None else config.subsets
         self._allowed = jnp.asarray(tuple(allowed), jnp.int32)
         self._masks = masks
