@@ -15,7 +15,8 @@ from mujoco import mjx
 
 from hsdjax.goal_spaces import GoalSpace
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets"
+# The top-level assets/ through the link hsdjax/_assets, which a wheel carries as package data.
+ASSETS = Path(__file__).resolve().parents[1] / "_assets"
 
 # Appendix A: qpos + U(-0.1, 0.1), qvel + 0.1 N(0, 1) at every reset.
 QPOS_NOISE = 0.1
