@@ -22,6 +22,8 @@
 #      sample, and 9 seeds at a quarter of that (bench/).
 #   4. Issue 4: 4,096 environments again (RETIME_ENVS; the target's size: the corridor walls
 #      changed after its last timing).
+# PARTS picks and orders them (default "study rows highlevel retime"): a call with too little
+# device time left for the 8-minute study can run PARTS="rows" alone.
 # ROBOTS, ENVS, HL_ARGS and TASK_ARGS shrink it for a check on a CPU, e.g. STUDY_MIN=1
 # TRAIN_PRESET=smoke HL_ARGS="--preset smoke --iterations 2 --skill-hidden 32" ROBOTS=walker
 # ENVS=8 TASK_ARGS="--tasks hurdles --jobs 2 --steps 4 --repeats 1".
@@ -53,8 +55,7 @@ highlevel() {
   hl --seeds 9 --updates-per-iter 16 --name highlevel_throughput_walker_gpu_quarter_updates
 }
 
-study
-task_rows ${ENVS:-1024 16384}
-highlevel
-task_rows ${RETIME_ENVS:-4096}
+rows() { task_rows ${ENVS:-1024 16384}; }
+retime() { task_rows ${RETIME_ENVS:-4096}; }
+for part in ${PARTS:-study rows highlevel retime}; do "$part"; done
 echo "== $(date +%T) all done"
