@@ -9,9 +9,12 @@ state = jax.jit(env.step)(state, action)
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 
 from hsdjax.envs.core import EnvSpec, Observation, RobotEnv, State, refresh_initial_states
 from hsdjax.envs.pretrain import PretrainConfig, PretrainEnv
+from hsdjax.goal_spaces import subset_names
 from hsdjax.robots import ROBOTS as _ROBOTS
 from hsdjax.robots import get_robot
 
@@ -36,20 +39,69 @@ def _with_overrides(config, overrides: dict, what: str):
     unknown = sorted(set(overrides) - set(valid))
     if unknown:
         raise ValueError(f"unknown override(s) {unknown} for {what}; valid overrides: {valid}")
-    return dataclasses.replace(config, **overrides)
+    typed = {k: _like(k, v, getattr(config, k), what) for k, v in overrides.items()}
+    return dataclasses.replace(config, **typed)
+
+
+def _like(name: str, value, default, what: str):
+    """`value` as the type of the field's default (an int or a list where a float or a tuple is
+    due); a value of another kind fails here, naming the field, rather than deep inside JAX."""
+
+    def bad(kind: str):
+        return ValueError(f"{what}: {name}={value!r} must be {kind} (default {default!r})")
+
+    if default is None:  # optional fields (subsets) are checked by the config itself
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad("True or False")
+        return value
+    if isinstance(default, numbers.Integral):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise bad("an int")
+        return int(value)
+    if isinstance(default, numbers.Real):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise bad("a number")
+        if not math.isfinite(value):
+            raise bad("finite")
+        return float(value)
+    if isinstance(default, tuple):
+        if not isinstance(value, tuple | list) or (default and len(value) != len(default)):
+            raise bad(f"a tuple of {len(default)}" if default else "a tuple")
+        if not default:
+            return tuple(value)
+        pairs = enumerate(zip(value, default, strict=True))
+        return tuple(_like(f"{name}[{i}]", v, d, what) for i, (v, d) in pairs)
+    if not isinstance(value, type(default)):
+        raise bad(f"a {type(default).__name__}")
+    return value
 
 
 def make(robot: str, task: str = "pretrain", **overrides) -> RobotEnv:
     """The environment `task` for `robot`; keyword overrides replace the task's defaults."""
     robot_desc = get_robot(robot)
+    config = make_config(robot, task, **overrides)
+    if task == "pretrain":
+        return PretrainEnv(robot_desc, config)
+    return task_classes(task)[0](robot_desc, config)
+
+
+def make_config(robot: str, task: str = "pretrain", **overrides):
+    """The configuration `make` would build the environment with, checked, without building it
+    (the trainers check `--env` overrides with it before anything compiles)."""
+    get_robot(robot)
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; valid tasks: {list(TASKS)}")
     if task == "pretrain":
         config = _with_overrides(PretrainConfig.for_robot(robot), overrides, f"{robot}/{task}")
-        return PretrainEnv(robot_desc, config)
-    env_cls, config_cls = task_classes(task)
+        config.validate(subset_names(get_robot(robot).goal_space))
+        return config
+    config_cls = task_classes(task)[1]
     default = config_cls.for_robot(robot) if hasattr(config_cls, "for_robot") else config_cls()
-    return env_cls(robot_desc, _with_overrides(default, overrides, f"{robot}/{task}"))
+    config = _with_overrides(default, overrides, f"{robot}/{task}")
+    config.validate()
+    return config
 
 
 def task_classes(task: str):
@@ -62,7 +114,7 @@ def task_classes(task: str):
 
 
 __all__ = [
-    "ROBOTS", "TASKS", "BENCHMARK_TASKS", "make", "task_classes",
+    "ROBOTS", "TASKS", "BENCHMARK_TASKS", "make", "make_config", "task_classes",
     "EnvSpec", "Observation", "RobotEnv", "State",
     "PretrainConfig", "PretrainEnv", "refresh_initial_states",
 ]  # fmt: skip

@@ -76,7 +76,8 @@ class PretrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r} {why}")
         if self.subsets is not None:
             n = len(subset_labels)
-            bad = [i for i in self.subsets if not (_is_int(i) and 0 <= i < n)]
+            listed = isinstance(self.subsets, tuple | list)
+            bad = [i for i in self.subsets if not (_is_int(i) and 0 <= i < n)] if listed else [0]
             if bad or not self.subsets:
                 valid = ", ".join(f"{i}={label}" for i, label in enumerate(subset_labels))
                 raise ValueError(

@@ -30,7 +30,7 @@ def check_time_budget(config) -> None:
     if isinstance(budget, bool) or not (
         isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
     ):
-        raise ValueError(f"time_budget_min={budget!r} must be a number >= 0 (0: no limit)")
+        raise ValueError(f"time_budget_min={budget!r} must be a finite number >= 0 (0: no limit)")
 
 
 def check_dtypes(config, names=("storage_dtype", "matmul_dtype")) -> None:
@@ -50,3 +50,18 @@ def with_overrides(config, overrides: dict):
     config = dataclasses.replace(config, **overrides)
     config.validate()
     return config
+
+
+def check_env_overrides(config, task: str | None = None) -> None:
+    """`config.env_overrides` are (name, value) pairs that the task's environment accepts; checked
+    on the environment's config alone, so a bad `--env` fails before anything is built."""
+    from hsdjax import envs
+
+    try:
+        overrides = dict(config.env_overrides)
+    except (TypeError, ValueError):
+        pairs = config.env_overrides
+        raise ValueError(f"env_overrides={pairs!r} must be (name, value) pairs") from None
+    if not all(isinstance(k, str) for k in overrides):
+        raise ValueError(f"env_overrides={config.env_overrides!r}: names must be strings")
+    envs.make_config(config.robot, task or config.task, **overrides)

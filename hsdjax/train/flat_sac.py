@@ -70,7 +70,13 @@ from hsdjax import replay
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import sac as sac_lib
 from hsdjax.train.compiled import FAST_COMPILE
-from hsdjax.train.config_checks import check_choice, check_dtypes, check_ints, with_overrides
+from hsdjax.train.config_checks import (
+    check_choice,
+    check_dtypes,
+    check_env_overrides,
+    check_ints,
+    with_overrides,
+)
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
 
 Array = jax.Array
@@ -155,14 +161,7 @@ class FlatSACConfig:
         te = self.target_entropy
         if te is not None and (isinstance(te, bool) or not isinstance(te, int | float)):
             raise ValueError(f"target_entropy={te!r} must be None or a number")
-        try:
-            overrides = dict(self.env_overrides)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"env_overrides={self.env_overrides!r} must be (name, value) pairs"
-            ) from None
-        if not all(isinstance(k, str) for k in overrides):
-            raise ValueError(f"env_overrides={self.env_overrides!r}: names must be strings")
+        check_env_overrides(self)
         check_dtypes(self)
         self.agent_config()  # SACConfig checks learning rates, temperature, discount, tau
 

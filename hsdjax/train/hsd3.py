@@ -64,7 +64,13 @@ from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
 from hsdjax.train.checkpoint import Skill
 from hsdjax.train.compiled import FAST_COMPILE
-from hsdjax.train.config_checks import check_choice, check_dtypes, check_ints, with_overrides
+from hsdjax.train.config_checks import (
+    check_choice,
+    check_dtypes,
+    check_env_overrides,
+    check_ints,
+    with_overrides,
+)
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
 
 Array = jax.Array
@@ -178,6 +184,9 @@ class HSD3TrainConfig:
                 f"one step may store num_envs * c = {self.num_envs * c} transitions, more than "
                 f"buffer_size={self.buffer_size}"
             )
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size={self.batch_size} exceeds buffer_size={self.buffer_size}")
+        check_env_overrides(self)
         check_dtypes(self)
         # HSD3Config checks critic_input, the learning rates, temperatures, discount and tau.
         self.agent_config()
