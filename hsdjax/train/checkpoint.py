@@ -320,6 +320,38 @@ def _goal_space_from_json(d: dict) -> gs.GoalSpace:
     )
 
 
+# What a run writes into its directory (besides logs): one of these there means a run is in it.
+RUN_FILES = ("config.json", "metrics.jsonl", "checkpoints")
+
+
+def has_checkpoint(run_dir: str | Path) -> bool:
+    """Whether `run_dir/checkpoints` holds a step, without creating anything."""
+    ckpt = Path(run_dir) / "checkpoints"
+    return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
+
+
+def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
+    """Before anything is built: `--resume` needs a checkpoint in `run_dir`, and a new run needs
+    a directory that holds no run yet (appending to another run's metrics would mix the two)."""
+    if run_dir is None:
+        if resume:
+            raise ValueError("--resume: no checkpoint found without a run directory")
+        return
+    out = Path(run_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a directory")
+    if resume:
+        if not has_checkpoint(out):
+            raise ValueError(f"--resume: no checkpoint found under {out}")
+        return
+    held = [name for name in RUN_FILES if (out / name).exists()]
+    if held:
+        raise ValueError(
+            f"{out} already holds a run ({', '.join(held)}): pass --resume to continue it, or "
+            "choose another --out"
+        )
+
+
 def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ()) -> list[str]:
     """Top-level fields in which a checkpoint's config JSON and the current config differ,
     compared as JSON (tuples are lists); `may_change` names fields that are not compared,

@@ -44,7 +44,13 @@ import numpy as np
 from hsdjax import goal_spaces as gs
 from hsdjax.train import driver, flat_sac
 from hsdjax.train import hsd3 as hsd3_train
-from hsdjax.train.checkpoint import Checkpointer, Skill, config_changes, load_skill
+from hsdjax.train.checkpoint import (
+    Checkpointer,
+    Skill,
+    check_run_dir,
+    config_changes,
+    load_skill,
+)
 from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
 
@@ -350,20 +356,24 @@ def train(
     ):
         raise ValueError(f"multirun was built for another configuration (fields {diff}); "
                          f"only {', '.join(driver_fields)} may differ")  # fmt: skip
-    mr = multirun or make_multirun(config, skill, compiler_options)
     run_cfg = config.run
     out = Path(out_dir) if out_dir is not None else None
-    ckpt = Checkpointer(out / "checkpoints") if out is not None else None
+    check_run_dir(out, resume)  # before anything is built
+    # A new run's directory is made once the programs are built (a bad skill leaves none behind).
+    ckpt = Checkpointer(out / "checkpoints") if resume else None
     config_json = config.to_json()
     if resume:  # checked before anything compiles
-        if ckpt is None or ckpt.latest_step() is None:
-            raise ValueError(f"--resume: no checkpoint found under {out}")
+        if ckpt.latest_step() is None:
+            raise ValueError(f"--resume: no complete checkpoint under {out}")
         # Only the run's length may change; the rest must match what the checkpoint was.
         diff = config_changes(ckpt.saved_config(), config_json,
                               may_change=("run.iterations", "time_budget_min"))  # fmt: skip
         if diff:
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
+    mr = multirun or make_multirun(config, skill, compiler_options)
+    if ckpt is None and out is not None:
+        ckpt = Checkpointer(out / "checkpoints")
     state = mr.init_call()
     if resume:
         state = ckpt.restore(state)

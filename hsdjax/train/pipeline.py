@@ -11,17 +11,20 @@ minutes, then HSD-3 and SAC with the `parallel` preset on Hurdles, Stairs and Po
 seeds, 10 minutes each) and "paper" (Table 3 skills, all five methods on all seven tasks, Table 5
 / appendix E settings, 3 seeds). A stage whose outputs exist is skipped (its skill.json /
 final_evaluation.json, unless that run was stopped by `train_time_budget_min`) and one with a
-checkpoint resumes, so a stopped pipeline continues where it was.
+checkpoint resumes, so a stopped pipeline continues where it was; one stopped before its first
+checkpoint starts over.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 from hsdjax import envs as envs_lib
 from hsdjax.train import downstream
+from hsdjax.train.checkpoint import has_checkpoint
 from hsdjax.train.config_checks import check_choice
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
 from hsdjax.train.pretrain import preset as pretrain_preset
@@ -121,9 +124,14 @@ def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
     return config
 
 
-def _has_checkpoint(run_dir: Path) -> bool:
-    ckpt = run_dir / "checkpoints"
-    return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
+def _resume(run_dir: Path) -> bool:
+    """Whether a stage continues from its checkpoint; a stage stopped before its first one
+    starts over, its leftovers (metrics of the lost iterations) removed."""
+    if has_checkpoint(run_dir):
+        return True
+    if run_dir.is_dir():
+        shutil.rmtree(run_dir)
+    return False
 
 
 def _finished(run_dir: Path) -> bool:
@@ -141,8 +149,8 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
     skills = out / "skills"
     if not (skills / "skill" / "skill.json").exists():
         print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
-        resume = _has_checkpoint(skills)
-        pretrain(config.pretrain_config(), out_dir=skills, resume=resume, progress=progress)
+        pretrain(config.pretrain_config(), out_dir=skills, resume=_resume(skills),
+                 progress=progress)  # fmt: skip
     runs = []
     for task in config.tasks:
         for method in config.methods:
@@ -153,7 +161,7 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
             print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})",
                   flush=True)  # fmt: skip
             train_config = config.train_config(task, method, str(skills / "skill"))
-            downstream.train(train_config, out_dir=run_dir, resume=_has_checkpoint(run_dir),
+            downstream.train(train_config, out_dir=run_dir, resume=_resume(run_dir),
                              progress=progress)  # fmt: skip
     result = report(runs, out / "report")
     print(f"== report: {result['table']}", flush=True)

@@ -39,6 +39,7 @@ from hsdjax.train import driver
 from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
+    check_env_overrides,
     check_ints,
     check_time_budget,
     with_overrides,
@@ -112,7 +113,9 @@ class SkillPretrainConfig:
         check_ints(self, ("warmup_samples", "eval_every", "checkpoint_every", "seed"), 0)
         for name in ("actor_lr", "critic_lr", "alpha_lr", "reach_lr", "init_alpha", "tau"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if isinstance(value, bool) or not (
+                isinstance(value, int | float) and math.isfinite(value) and value > 0
+            ):
                 raise ValueError(f"{name}={value!r} must be a positive number")
         if self.batch_size > self.buffer_size:
             raise ValueError(
@@ -124,13 +127,15 @@ class SkillPretrainConfig:
                 f"more than buffer_size={self.buffer_size}"
             )
         check_dtypes(self)
-        if self.discount is not None and not 0 < self.discount <= 1:
+        d = self.discount
+        if d is not None and (
+            isinstance(d, bool) or not isinstance(d, int | float) or not 0 < d <= 1
+        ):
             raise ValueError(f"discount={self.discount!r} must be in (0, 1] or None")
         if self.tau > 1:
             raise ValueError(f"tau={self.tau!r} must be in (0, 1]")
         check_time_budget(self)
-        # Builds the environment config, which checks the overrides' names and values.
-        make_env(self)
+        check_env_overrides(self, "pretrain")
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -652,26 +657,31 @@ def pretrain(
     of tracing them again.
     """
     from hsdjax.train import logging as run_logging
-    from hsdjax.train.checkpoint import Checkpointer, config_changes, export_skill
+    from hsdjax.train.checkpoint import Checkpointer, check_run_dir, config_changes, export_skill
 
-    if trainer is None:
-        trainer = make_pretrain(config)
-    elif diff := config_changes(trainer.config.to_json(), config.to_json(), DRIVER_FIELDS):
+    if trainer is not None and (
+        diff := config_changes(trainer.config.to_json(), config.to_json(), DRIVER_FIELDS)
+    ):
         raise ValueError(f"trainer was built for another configuration (fields {diff}); "
                          f"only {', '.join(DRIVER_FIELDS)} may differ")  # fmt: skip
+    config.validate()
     out = Path(out_dir) if out_dir is not None else None
+    check_run_dir(out, resume)  # before anything compiles
     ckpt = Checkpointer(out / "checkpoints") if out is not None else None
-    # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
-    # operation separately, which takes longer than the whole program.
-    state = trainer.init_jit(jax.random.PRNGKey(config.seed))
     if resume:
-        if ckpt is None or ckpt.latest_step() is None:
-            raise ValueError(f"--resume: no checkpoint found under {out}")
+        if ckpt.latest_step() is None:
+            raise ValueError(f"--resume: no complete checkpoint under {out}")
         # Only the run's length may change (extending a run).
         diff = config_changes(ckpt.saved_config(), config.to_json(),
                               may_change=("iterations", "time_budget_min"))  # fmt: skip
         if diff:
+            ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
+    trainer = trainer or make_pretrain(config)
+    # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
+    # operation separately, which takes longer than the whole program.
+    state = trainer.init_jit(jax.random.PRNGKey(config.seed))
+    if resume:
         state = ckpt.restore(state)
     # Committed to the devices like the chunk's outputs: with the uncommitted arrays of `init`,
     # the second chunk call would see other argument signatures and compile the chunk again.
