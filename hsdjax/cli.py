@@ -2,17 +2,18 @@
 
     hsdjax rollout --robot walker --envs 64 --steps 200      # random actions, prints steps/s
     hsdjax pretrain --robot walker --preset paper --out runs/walker [--resume]
-    hsdjax pretrain --robot walker --preset smoke --batch-size 64 --env ctrl_cost=0.001
+    hsdjax pretrain --robot walker --batch-size 64 --env ctrl_cost=0.001 --out runs/small
     hsdjax plot runs/walker                                  # learning curves to PNG
-    hsdjax train --robot walker --task hurdles --method hsd3 --skills runs/walker --seeds 9 \
-        --out runs/hurdles-hsd3          # methods: hsd3 sd sd_star hsd_bandit sac
+    hsdjax train --robot walker --task hurdles --method hsd3 --skills runs/walker --seeds 9
+        --preset paper --out runs/hurdles-hsd3     # methods: hsd3 sd sd_star hsd_bandit sac
     hsdjax report runs/ --out runs/report                    # curves + Table-1 markdown
     hsdjax pipeline --robot walker --out runs/pipeline       # pre-train, train, report
     hsdjax render --robot walker --task hurdles --out walker_hurdles.mp4   # or .gif, .png (strip)
     hsdjax render --overview --robot walker --out docs/tasks_walker.png    # every task, one grid
 
 Every field of the pre-training and the high-level configurations is an option (`--batch-size`,
-`--num-envs`, ...); environment hyper-parameters go through `--env NAME=VALUE`.
+`--num-envs`, ...); environment hyper-parameters go through `--env NAME=VALUE`. `pretrain` and
+`train` default to the `smoke` preset (tiny, for a CPU); `--preset paper` is the paper's.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ from pathlib import Path
 
 
 def _parse_value(text: str):
+    """A Python literal (`0.1`, `(1, 2)`, `None`), true / false in any case, else the text."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
     try:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
@@ -75,7 +79,10 @@ def cmd_pretrain(args, field_names) -> int:
     print(f"pre-training {config.robot} ({config.preset}): {config.total_samples:,} samples, "
           f"{config.iterations * config.updates_per_iter:,} updates of batch {config.batch_size}, "
           f"{config.num_envs} environments", flush=True)  # fmt: skip
-    result = pretrain(config, out_dir=args.out, resume=args.resume)
+    try:
+        result = pretrain(config, out_dir=args.out, resume=args.resume)
+    except ValueError as e:  # the run directory, --resume, the checkpoint: named in the message
+        raise SystemExit(f"hsdjax pretrain: {e}") from None
     if result.evaluation is not None:
         success = result.evaluation["success"]
         print(f"done in {result.wall_clock_s:.0f} s: mean success {float(success.mean()):.2f} "
@@ -121,7 +128,10 @@ def cmd_train(args, field_names) -> int:
         f"{run.total_samples:,} samples, {run.num_envs} environments each",
         flush=True,
     )
-    result = downstream.train(config, out_dir=args.out, resume=args.resume)
+    try:
+        result = downstream.train(config, out_dir=args.out, resume=args.resume)
+    except ValueError as e:  # the run directory, --resume, the skill: named in the message
+        raise SystemExit(f"hsdjax train: {e}") from None
     if result.evaluations:
         means = result.evaluations[-1]["return_mean"]
         print(f"done in {result.wall_clock_s:.0f} s: final mean return per run "
@@ -134,7 +144,7 @@ def cmd_report(args) -> int:
 
     try:
         result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples)
-    except ValueError as e:
+    except (ValueError, OSError) as e:
         raise SystemExit(f"hsdjax report: {e}") from None
     print(Path(result["table"]).read_text())
     print(f"wrote {result['table']}, {result['curves']}, {result['summary']}")
@@ -160,14 +170,20 @@ def cmd_pipeline(args) -> int:
     print(f"pipeline {config.preset} for the {config.robot}: skills ({config.pretrain_preset}), "
           f"then {list(config.methods)} on {list(config.tasks)} with {config.seeds} seeds",
           flush=True)  # fmt: skip
-    pipeline.run_pipeline(config, args.out)
+    try:
+        pipeline.run_pipeline(config, args.out)
+    except ValueError as e:
+        raise SystemExit(f"hsdjax pipeline: {e}") from None
     return 0
 
 
 def cmd_plot(args) -> int:
     from hsdjax.train.plots import plot_run
 
-    print(plot_run(args.run, args.out))
+    try:
+        print(plot_run(args.run, args.out))
+    except (ValueError, OSError) as e:
+        raise SystemExit(f"hsdjax plot: {e}") from None
     return 0
 
 
@@ -176,6 +192,9 @@ def cmd_rollout(args) -> int:
 
     from hsdjax import envs
 
+    for name in ("envs", "steps"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"hsdjax rollout: --{name} {getattr(args, name)} must be >= 1")
     env = envs.make(args.robot, "pretrain")
     n, nu = args.envs, env.spec.action_size
 

@@ -4,6 +4,7 @@ anything compiles (the runs themselves are tested through `hsdjax.train.downstre
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -69,3 +70,70 @@ def test_pipeline_continues_runs_stopped_by_their_time_budget(tmp_path):
     assert not pipeline._finished(tmp_path)
     final.write_text(json.dumps({"stopped_by_time_budget": False}))
     assert pipeline._finished(tmp_path)
+
+
+SKILL = str(Path(__file__).parents[1] / "docs/results/walker_cpu_skill")  # a Walker skill
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["train", "--method", "sac", "--env", "foo=1"], ["unknown override(s) ['foo']"]),
+        (["train", "--method", "sac", "--env", "spacing=abc"], ["spacing='abc'", "tuple of 2"]),
+        (["train", "--method", "sac", "--env", "episode_length=1.5"], ["episode_length=1.5"]),
+        (["train", "--method", "sac", "--env", "spacing=(4.0,1.0)"], ["spacing=(4.0, 1.0)"]),
+        (["pretrain", "--env", "ctrl_cost=abc"], ["ctrl_cost='abc'", "a number"]),
+        (["pretrain", "--env", "ctrl_cost=nan"], ["ctrl_cost='nan'"]),
+        (["pretrain", "--env", "subsets=5"], ["subsets=5", "0=height"]),
+        (["pretrain", "--discount", "abc"], ["discount='abc'"]),
+        (["pretrain", "--tau", "True"], ["tau=True"]),
+        (["train", "--method", "hsd3", "--skills", SKILL, "--batch-size", "1000000"],
+         ["batch_size=1000000 exceeds buffer_size"]),
+        (["train", "--method", "sac", "--resume"], ["--resume: no checkpoint found"]),
+        (["pretrain", "--resume"], ["--resume: no checkpoint found"]),
+        (["train", "--skills", SKILL, "--robot", "humanoid"], ["skill is for robot 'walker'"]),
+        (["rollout", "--envs", "0"], ["--envs 0"]),
+        (["rollout", "--steps", "-1"], ["--steps -1"]),
+    ],
+)  # fmt: skip
+def test_bad_input_exits_with_a_message_before_anything_compiles(tmp_path, argv, words):
+    """Each ends in one line naming the bad value, and leaves no run directory behind."""
+    out = tmp_path / "run"
+    needs_out = argv[0] in ("train", "pretrain")
+    message = _exit_message(argv + (["--out", str(out)] if needs_out else []))
+    for w in words:
+        assert w in message
+    assert not out.exists()
+
+
+def test_values_parse_as_python_literals_and_booleans_in_any_case():
+    from hsdjax.cli import _parse_value
+
+    assert _parse_value("false") is False and _parse_value("True") is True
+    assert _parse_value("0.9,1.2") == (0.9, 1.2) and _parse_value("None") is None
+    assert _parse_value("float32") == "float32"
+
+
+def test_a_new_run_refuses_a_directory_that_holds_one(tmp_path):
+    (tmp_path / "metrics.jsonl").write_text("{}\n")
+    message = _exit_message(["train", "--method", "sac", "--out", str(tmp_path)])
+    assert "already holds a run (metrics.jsonl)" in message and "--resume" in message
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert "is a file" in _exit_message(["pretrain", "--out", str(afile)])
+
+
+def test_pipeline_restarts_a_stage_stopped_before_its_first_checkpoint(tmp_path):
+    stage = tmp_path / "hurdles-sac"
+    stage.mkdir()
+    (stage / "metrics.jsonl").write_text("{}\n")
+    assert not pipeline._resume(stage) and not stage.exists()
+    (stage / "checkpoints" / "12").mkdir(parents=True)
+    assert pipeline._resume(stage) and stage.exists()
+
+
+def test_report_rejects_a_missing_path_and_a_bad_sample_count(tmp_path):
+    missing = str(tmp_path / "nowhere")
+    assert "no such file or directory" in _exit_message(["report", missing, "--out", "r"])
+    message = _exit_message(["report", str(tmp_path), "--out", "r", "--at-samples", "nan"])
+    assert "at_samples=nan" in message

@@ -278,7 +278,14 @@ def report(
     "groups": number of (robot, task, method) groups}."""
     if metric not in METRICS:
         raise ValueError(f"metric {metric!r} is not one of {list(METRICS)}")
+    if at_samples is not None and (
+        isinstance(at_samples, bool) or not math.isfinite(at_samples) or at_samples < 0
+    ):
+        raise ValueError(f"at_samples={at_samples!r} must be a finite number of samples >= 0")
     paths = [paths] if isinstance(paths, str | Path) else list(paths)
+    missing = [str(p) for p in paths if not Path(p).exists()]
+    if missing:
+        raise ValueError(f"no such file or directory: {missing}")
     runs = [r for d in find_runs(paths) if (r := _read_run(d, metric)) is not None]
     if not runs:
         raise ValueError(
