@@ -21,6 +21,7 @@ if [ -z "$skills" ]; then
   skills="$out/skills"
   if [ ! -f "$skills/skill/skill.json" ]; then
     echo "== pre-training skills (${PRETRAIN_PRESET:-fast}, ${PRETRAIN_MIN:-5} min)"
+    rm -rf "$skills"  # an unfinished earlier attempt: start over
     $hsdjax pretrain --robot walker --preset "${PRETRAIN_PRESET:-fast}" --out "$skills" \
       --checkpoint-every 0 --time-budget-min "${PRETRAIN_MIN:-5}" > "$out/pretrain.log" 2>&1 \
       || { tail -n 20 "$out/pretrain.log"; exit 1; }
@@ -31,7 +32,10 @@ pids=()
 for task in $tasks; do
   for method in hsd3 sac; do
     run="$out/$task-$method"
-    resume=(); [ -d "$run/checkpoints" ] && resume=(--resume)
+    # Resume from a checkpoint; a run stopped before its first one starts over (a new run
+    # refuses a directory that holds one).
+    resume=()
+    if ls "$run/checkpoints" 2>/dev/null | grep -qx '[0-9]*'; then resume=(--resume); else rm -rf "$run"; fi
     skill=(); [ "$method" = hsd3 ] && skill=(--skills "$skills")
     $hsdjax train --robot walker --task "$task" --method "$method" "${skill[@]}" --seeds 3 \
       --preset "${TRAIN_PRESET:-parallel}" --time-budget-min "$train_min" --out "$run" \
