@@ -2,13 +2,16 @@
 
 A control step is `substeps` calls of `mjx.step` (0.025 s for both robots) followed by the
 external contact forces that the proprioceptive observation needs, then a kinematics pass.
-`mjx.step` integrates after its forward pass, so without that pass the body poses (`xpos`,
-`xmat`: the feet in the goal features, a task's torso x, the pole's tilt) would be one 5 ms
-substep older than `qpos`; the published environments step with dm_control, which recomputes
-positions after every step. MuJoCo computes those in
-`mj_rnePostConstraint`, which also runs two passes over the body tree for accelerations and
-internal forces that nothing here reads; `external_contact_forces` computes only `cfrc_ext`, for a
-fraction of the cost (it is tested against MuJoCo C's `cfrc_ext`).
+
+Contact forces: MuJoCo computes them in `mj_rnePostConstraint`, which also runs two passes over
+the body tree for accelerations and internal forces that nothing here reads;
+`external_contact_forces` computes only `cfrc_ext`, for a fraction of the cost (it is tested
+against MuJoCo C's `cfrc_ext`).
+
+Kinematics: `mjx.step` integrates after its forward pass, so without that pass the body poses
+(`xpos`, `xmat`: the feet in the goal features, a task's torso x, the pole's tilt) would be one
+5 ms substep older than `qpos`; the published environments step with dm_control, which
+recomputes positions after every step.
 """
 
 from __future__ import annotations

@@ -76,9 +76,8 @@ class PretrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r} {why}")
         if self.subsets is not None:
             n = len(subset_labels)
-            listed = isinstance(self.subsets, tuple | list)
-            bad = [i for i in self.subsets if not (_is_int(i) and 0 <= i < n)] if listed else [0]
-            if bad or not self.subsets:
+            listed = isinstance(self.subsets, tuple | list) and len(self.subsets) > 0
+            if not listed or not all(_is_int(i) and 0 <= i < n for i in self.subsets):
                 valid = ", ".join(f"{i}={label}" for i, label in enumerate(subset_labels))
                 raise ValueError(
                     f"subsets={self.subsets!r}: expected a non-empty tuple of goal-space indices "
