@@ -26,8 +26,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
+from hsdjax._mjx import mjx
 from hsdjax.envs import physics
 from hsdjax.goal_spaces import GoalSpace
 from hsdjax.robots import Robot

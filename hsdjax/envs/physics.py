@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
-from mujoco.mjx._src import support
+
+from hsdjax._mjx import mjx, support
 
 # A substep monitor reads the data after every physics substep and returns a pytree of booleans;
 # the control step returns their logical OR over the substeps (contact events such as Gaps' lava

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from hsdjax._mjx import mjx
 from hsdjax.goal_spaces import GoalSpace
 
 # The top-level assets/ through the link hsdjax/_assets, which a wheel carries as package data.

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
+from hsdjax._mjx import mjx
 from hsdjax.goal_spaces import humanoid_goal_space
 from hsdjax.robots.base import ASSETS, Robot
 from hsdjax.rotations import quat_conj, quat_rotate, twist_swing, yaw_twist

@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
+from hsdjax._mjx import mjx
 from hsdjax.envs import physics
 from hsdjax.envs.core import EnvSpec, Observation, RobotEnv, State, tree_where
 from hsdjax.robots import Robot
