@@ -37,17 +37,26 @@ def _parse_value(text: str):
         return text
 
 
+def _integral(value):
+    """1e6 -> 1000000 for an int field; anything else unchanged (the config's check names it)."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
 def _config_options(parser: argparse.ArgumentParser, *classes) -> list[str]:
     names = []
     fields = {f.name: f for cls in classes for f in dataclasses.fields(cls)}
     for f in fields.values():
         if f.name in ("robot", "task", "preset", "method", "env_overrides"):
             continue
+        is_int = str(f.type) in ("int", "int | None")
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
             dest=f.name,
-            type=_parse_value,
+            type=(lambda text: _integral(_parse_value(text))) if is_int else _parse_value,
             default=None,
+            metavar="INT" if is_int else str(f.type).split(" ")[0].upper(),
             help=f"override {f.name} (preset value by default)",
         )
         names.append(f.name)
@@ -64,7 +73,7 @@ def _env_overrides(args) -> dict:
     return env_overrides
 
 
-def cmd_pretrain(args, field_names) -> int:
+def cmd_pretrain(args, field_names: list[str]) -> int:
     from hsdjax.train.pretrain import preset, pretrain
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
@@ -101,7 +110,7 @@ def _skill_dir(path: str) -> str:
                      f"from `hsdjax pretrain --out {path}`, or a skill directory)")  # fmt: skip
 
 
-def cmd_train(args, field_names) -> int:
+def cmd_train(args, field_names: list[str]) -> int:
     from hsdjax.train import downstream
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
@@ -109,6 +118,8 @@ def cmd_train(args, field_names) -> int:
     if env_overrides:
         overrides["env_overrides"] = tuple(sorted(env_overrides.items()))
     skill = None
+    if args.method == "sac" and args.skills is not None:
+        raise SystemExit("hsdjax train: --method sac trains without skills; drop --skills")
     if args.method != "sac":
         if args.skills is None:
             raise SystemExit(f"hsdjax train: --method {args.method} needs --skills DIR")
@@ -253,130 +264,187 @@ def cmd_render(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    from hsdjax.envs import BENCHMARK_TASKS, TASKS
-    from hsdjax.train.downstream import METHODS
-    from hsdjax.train.flat_sac import FlatSACConfig
-    from hsdjax.train.hsd3 import HSD3TrainConfig
-    from hsdjax.train.pipeline import PIPELINE_PRESETS
+def _add_pretrain(p: argparse.ArgumentParser) -> dict:
     from hsdjax.train.pretrain import SkillPretrainConfig
 
-    parser = argparse.ArgumentParser(
-        prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("pretrain", help="unsupervised skill pre-training (Algorithm 1)")
-    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
+    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
     p.add_argument("--preset", default="smoke",
                    choices=["paper", "paper_parallel", "fast", "smoke"])  # fmt: skip
     p.add_argument("--out", required=True, help="run directory (metrics, checkpoints, skill)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.add_argument("--env", action="append", metavar="NAME=VALUE",
                    help="environment override, e.g. ctrl_cost=0.001 (repeatable)")  # fmt: skip
-    fields = _config_options(p, SkillPretrainConfig)
+    return {"field_names": _config_options(p, SkillPretrainConfig)}
 
-    p_train = sub.add_parser(
-        "train",
-        help="a method on a benchmark task, many seeds at once",
-        description="High-level training (Algorithm 2) and the baselines. "
-        "Every config field is an option; unknown ones for the method fail.",
+
+def _add_train(p: argparse.ArgumentParser) -> dict:
+    from hsdjax.envs import BENCHMARK_TASKS
+    from hsdjax.train.downstream import METHODS
+    from hsdjax.train.flat_sac import FlatSACConfig
+    from hsdjax.train.hsd3 import HSD3TrainConfig
+
+    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    p.add_argument("--task", default="hurdles", choices=list(BENCHMARK_TASKS), help="task")
+    p.add_argument("--method", default="hsd3", choices=list(METHODS), help="method")
+    p.add_argument(
+        "--preset",
+        default="smoke",
+        choices=["paper", "parallel", "smoke"],
+        help="smoke: tiny, for a CPU; paper: Table 5; parallel: many environments",
     )
-    p_train.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
-    p_train.add_argument("--task", default="hurdles", choices=list(BENCHMARK_TASKS))
-    p_train.add_argument("--method", default="hsd3", choices=list(METHODS))
-    p_train.add_argument("--preset", default="smoke", choices=["paper", "parallel", "smoke"])
-    p_train.add_argument(
+    p.add_argument(
         "--skills", default=None, help="pre-training run directory (or its skill/); not for sac"
     )
-    p_train.add_argument("--seeds", type=int, default=1, help="independent runs in one program")
-    p_train.add_argument(
+    p.add_argument("--seeds", type=int, default=1, help="independent runs in one program")
+    p.add_argument(
         "--goal-spaces",
         default=None,
         help="comma-separated goal-space names: SD's one, SD*'s sweep, or "
         "those HSD-3 / HSD-Bandit choose from (default: the method's)",
     )
-    p_train.add_argument("--out", required=True, help="run directory")
-    p_train.add_argument("--resume", action="store_true")
-    p_train.add_argument("--checkpoint-every", type=int, default=0,
-                         help="iterations between checkpoints (0: only at the end)")  # fmt: skip
-    p_train.add_argument("--time-budget-min", type=float, default=0.0,
-                         help="stop (evaluated, checkpointed) after this many wall-clock minutes, "
-                         "compilation included; --resume continues (0: no limit)")  # fmt: skip
-    p_train.add_argument(
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    p.add_argument("--checkpoint-every", type=int, default=0,
+                   help="iterations between checkpoints (0: only at the end)")  # fmt: skip
+    p.add_argument("--time-budget-min", type=float, default=0.0,
+                   help="stop (evaluated, checkpointed) after this many wall-clock minutes, "
+                   "compilation included; --resume continues (0: no limit)")  # fmt: skip
+    p.add_argument(
         "--env",
         action="append",
         metavar="NAME=VALUE",
         help="environment override, e.g. episode_length=500 (repeatable)",
     )
-    train_fields = _config_options(p_train, HSD3TrainConfig, FlatSACConfig)
+    return {"field_names": _config_options(p, HSD3TrainConfig, FlatSACConfig)}
 
-    p_report = sub.add_parser("report", help="learning curves and a Table-1 markdown table")
-    p_report.add_argument("runs", nargs="+", help="run directories or folders holding them")
-    p_report.add_argument("--out", required=True, help="directory for table.md, curves.png")
-    p_report.add_argument("--metric", default="return", choices=["return", "score"])
-    p_report.add_argument(
+
+def _add_report(p: argparse.ArgumentParser) -> dict:
+    p.add_argument("runs", nargs="+", help="run directories or folders holding them")
+    p.add_argument("--out", required=True, help="directory for table.md, curves.png")
+    p.add_argument(
+        "--metric", default="return", choices=["return", "score"], help="what the table reports"
+    )
+    p.add_argument(
         "--at-samples",
         type=float,
         default=None,
         help="report the evaluation nearest this many samples per run",
     )
+    return {}
 
-    p_pipe = sub.add_parser("pipeline", help="pre-train skills, train the methods, report")
-    p_pipe.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
-    p_pipe.add_argument("--preset", default="tiny", choices=list(PIPELINE_PRESETS))
-    p_pipe.add_argument("--out", default="runs/pipeline")
-    p_pipe.add_argument("--tasks", default=None, help="comma-separated (default: the preset's)")
-    p_pipe.add_argument("--methods", default=None, help="comma-separated (default: the preset's)")
-    p_pipe.add_argument("--seeds", type=int, default=None)
-    p_pipe.add_argument(
+
+def _add_pipeline(p: argparse.ArgumentParser) -> dict:
+    from hsdjax.train.pipeline import PIPELINE_PRESETS
+
+    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    p.add_argument(
+        "--preset", default="tiny", choices=list(PIPELINE_PRESETS), help="pipeline preset"
+    )
+    p.add_argument(
+        "--out", default="runs/pipeline", help="directory for every stage and the report"
+    )
+    p.add_argument("--tasks", default=None, help="comma-separated (default: the preset's)")
+    p.add_argument("--methods", default=None, help="comma-separated (default: the preset's)")
+    p.add_argument(
+        "--seeds", type=int, default=None, help="runs per task and method (default: the preset's)"
+    )
+    p.add_argument(
         "--train-time-budget-min",
         type=float,
         default=None,
         help="wall-clock minutes per task and method (default: the preset's)",
     )
+    return {}
 
-    p_plot = sub.add_parser("plot", help="draw a run's learning curves to PNG")
-    p_plot.add_argument("run", help="run directory with metrics.jsonl")
-    p_plot.add_argument("--out", default=None, help="PNG path (default RUN/curves.png)")
 
-    p_roll = sub.add_parser("rollout", help="random-action rollout of the pre-training env")
-    p_roll.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
-    p_roll.add_argument("--envs", type=int, default=64)
-    p_roll.add_argument("--steps", type=int, default=200)
-    p_roll.add_argument("--seed", type=int, default=0)
+def _add_plot(p: argparse.ArgumentParser) -> dict:
+    p.add_argument("run", help="run directory with metrics.jsonl")
+    p.add_argument("--out", default=None, help="PNG path (default RUN/curves.png)")
+    return {}
 
-    p_render = sub.add_parser("render", help="render a random-action rollout or a task overview",
-                              description="Headless rendering (EGL, else OSMesa; or set "
-                              "MUJOCO_GL). Random actions in [-1, 1].")  # fmt: skip
-    p_render.add_argument("--robot", default="walker", choices=["walker", "humanoid"])
-    p_render.add_argument("--task", default=None, choices=list(TASKS),
-                          help="the task to roll out (default hurdles)")  # fmt: skip
-    p_render.add_argument("--out", required=True,
-                          help=".mp4 / .gif (video) or .png (a strip of frames); with "
-                          "--overview a .png grid or a directory")  # fmt: skip
-    p_render.add_argument("--overview", action="store_true",
-                          help="each benchmark task after reset, wide shot, one grid")  # fmt: skip
-    p_render.add_argument("--steps", type=int, default=200)
-    p_render.add_argument("--seed", type=int, default=0)
-    p_render.add_argument("--width", type=int, default=480)
-    p_render.add_argument("--height", type=int, default=320)
-    p_render.add_argument("--camera", default="track", choices=["track", "wide"])
 
+def _add_rollout(p: argparse.ArgumentParser) -> dict:
+    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    p.add_argument("--envs", type=int, default=64, help="parallel environments")
+    p.add_argument("--steps", type=int, default=200, help="control steps per environment")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the resets")
+    return {}
+
+
+def _add_render(p: argparse.ArgumentParser) -> dict:
+    from hsdjax.envs import TASKS
+
+    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    p.add_argument("--task", default=None, choices=list(TASKS),
+                   help="the task to roll out (default hurdles)")  # fmt: skip
+    p.add_argument("--out", required=True,
+                   help=".mp4 / .gif (video) or .png (a strip of frames); with "
+                   "--overview a .png grid or a directory")  # fmt: skip
+    p.add_argument("--overview", action="store_true",
+                   help="each benchmark task after reset, wide shot, one grid")  # fmt: skip
+    p.add_argument("--steps", type=int, default=200, help="control steps to render")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the course and actions")
+    p.add_argument("--width", type=int, default=480, help="frame width in pixels")
+    p.add_argument("--height", type=int, default=320, help="frame height in pixels")
+    p.add_argument(
+        "--camera",
+        default="track",
+        choices=["track", "wide"],
+        help="track follows the robot; wide shows the course",
+    )
+    return {}
+
+
+class _HelpWithDefaults(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default where it has one (not for None / off: "the preset's")."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+# name: (one-line help, description or None, options builder, runner)
+COMMANDS = {
+    "pretrain": ("unsupervised skill pre-training (Algorithm 1)", None, _add_pretrain,
+                 cmd_pretrain),
+    "train": ("a method on a benchmark task, many seeds at once",
+              "High-level training (Algorithm 2) and the baselines. Every config field is an "
+              "option; unknown ones for the method fail.", _add_train, cmd_train),
+    "report": ("learning curves and a Table-1 markdown table", None, _add_report, cmd_report),
+    "pipeline": ("pre-train skills, train the methods, report", None, _add_pipeline,
+                 cmd_pipeline),
+    "plot": ("draw a run's learning curves to PNG", None, _add_plot, cmd_plot),
+    "rollout": ("random-action rollout of the pre-training env", None, _add_rollout,
+                cmd_rollout),
+    "render": ("render a random-action rollout or a task overview",
+               "Headless rendering (EGL, else OSMesa; or set MUJOCO_GL). Random actions in "
+               "[-1, 1].", _add_render, cmd_render),
+}  # fmt: skip
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = argparse.ArgumentParser(
+        prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    # Only the command being run gets its options: they import JAX, MJX and the trainers (about
+    # 4 s), which `hsdjax --help` and a mistyped command need not wait for. The top-level parser
+    # has no options but -h, so the first word that is not an option is the command.
+    command = next((a for a in argv if not a.startswith("-")), None)
+    extra = {}
+    for name, (help_text, description, add_options, _) in COMMANDS.items():
+        p = sub.add_parser(
+            name,
+            help=help_text,
+            description=description or help_text,
+            formatter_class=_HelpWithDefaults,
+        )
+        if name == command:
+            extra = add_options(p)
     args = parser.parse_args(argv)
-    if args.command == "pretrain":
-        return cmd_pretrain(args, fields)
-    if args.command == "train":
-        return cmd_train(args, train_fields)
-    if args.command == "report":
-        return cmd_report(args)
-    if args.command == "pipeline":
-        return cmd_pipeline(args)
-    if args.command == "plot":
-        return cmd_plot(args)
-    if args.command == "render":
-        return cmd_render(args)
-    return cmd_rollout(args)
+    return COMMANDS[args.command][3](args, **extra)
 
 
 if __name__ == "__main__":

@@ -90,6 +90,10 @@ def make_goal_space(
     """Validated GoalSpace; `delta` and `twist` list feature names."""
     names = tuple(names)
     n = len(names)
+    for kind, given in (("feature", names), ("primitive", tuple(primitive_names))):
+        repeated = sorted({nm for nm in given if given.count(nm) > 1})
+        if repeated:  # looked up by name: delta and twist features, goal spaces ("x+pitch")
+            raise ValueError(f"{kind} names must be unique; repeated: {repeated} in {given}")
     low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
     if low.shape != (n,) or high.shape != (n,):
         raise ValueError(

@@ -490,6 +490,13 @@ def check_output(path: str | os.PathLike) -> str:
     return ext
 
 
+def check_size(**sizes: int) -> None:
+    """A ValueError naming the first of `sizes` (steps, width, height) that is not an int >= 1."""
+    for name, value in sizes.items():
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"{name}={value!r} must be an integer >= 1")
+
+
 def strip(frames: np.ndarray, count: int = 6) -> np.ndarray:
     """`count` evenly spaced frames (all of them if fewer) side by side: (H, n * W, 3)."""
     idx = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int))
@@ -536,6 +543,7 @@ def render_video(robot: str, task: str, out, steps: int = 200, seed: int = 0, wi
     from hsdjax import envs
 
     check_output(out)
+    check_size(steps=steps, width=width, height=height)
     env = envs.make(robot, task)
     traj = rollout(env, jax.random.PRNGKey(seed), steps, policy)
     frames = render_frames(env, traj, width, height, camera=camera)
@@ -578,6 +586,7 @@ def overview(robot: str, out, tasks: Sequence[str] | None = None, width: int = 4
 
     from hsdjax import envs
 
+    check_size(width=width, height=height, columns=columns)
     out = Path(out)
     to_dir = out.suffix.lower() != ".png"
     grid_path = out / f"tasks_{robot}.png" if to_dir else out

@@ -92,6 +92,10 @@ SKILL = str(Path(__file__).parents[1] / "docs/results/walker_cpu_skill")  # a Wa
         (["train", "--method", "sac", "--resume"], ["--resume: no checkpoint found"]),
         (["pretrain", "--resume"], ["--resume: no checkpoint found"]),
         (["train", "--skills", SKILL, "--robot", "humanoid"], ["skill is for robot 'walker'"]),
+        (["train", "--method", "sac", "--skills", SKILL], ["trains without skills"]),
+        (["pretrain", "--iterations", "1.5"], ["iterations=1.5"]),
+        (["render", "--width", "0", "--out", "never.png"], ["width=0", ">= 1"]),
+        (["render", "--overview", "--height", "-2", "--out", "never.png"], ["height=-2"]),
         (["rollout", "--envs", "0"], ["--envs 0"]),
         (["rollout", "--steps", "-1"], ["--steps -1"]),
     ],
@@ -137,3 +141,43 @@ def test_report_rejects_a_missing_path_and_a_bad_sample_count(tmp_path):
     assert "no such file or directory" in _exit_message(["report", missing, "--out", "r"])
     message = _exit_message(["report", str(tmp_path), "--out", "r", "--at-samples", "nan"])
     assert "at_samples=nan" in message
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    message = _exit_message(["report", str(tmp_path), "--out", str(afile)])
+    assert "is a file" in message and str(afile) in message
+
+
+def test_integer_options_take_integral_floats():
+    import argparse
+
+    from hsdjax.cli import _config_options
+    from hsdjax.train.pretrain import SkillPretrainConfig
+
+    parser = argparse.ArgumentParser()
+    _config_options(parser, SkillPretrainConfig)
+    args = parser.parse_args(["--iterations", "1e6", "--batch-size", "2.5", "--discount", "1e0"])
+    assert args.iterations == 1_000_000 and type(args.iterations) is int
+    assert args.batch_size == 2.5  # not integral: left for the config's check to name
+    assert type(args.discount) is float  # a float field keeps its float
+
+
+def test_top_level_help_lists_the_commands_without_importing_jax():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from hsdjax.cli import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "print('jax' in sys.modules, 'mujoco' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "pretrain" in out.stdout and "render" in out.stdout
+    assert out.stdout.strip().endswith("False False")
+
+
+def test_a_command_help_shows_its_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["rollout", "--help"])
+    text = capsys.readouterr().out
+    assert "parallel environments (default: 64)" in text

@@ -90,6 +90,7 @@ def test_runs_and_goal_space_masks(skill_dir):
         (dict(method="sd", goal_spaces=("z",)), r"unknown goal space\(s\) \['z'\]"),
         (dict(method="sd_star", goal_spaces=("x", "x")), "duplicates"),
         (dict(method="sac", goal_spaces=("x",)), "no goal spaces"),
+        (dict(method="sac", skill="runs/walker"), "trains without skills"),
         (dict(method="hsd3", seeds=0), "seeds=0"),
         (dict(method="hsd3", skill=None), "needs a pre-trained skill"),
         (dict(method="hsd3", batch_size=-1), "batch_size=-1"),
@@ -97,7 +98,7 @@ def test_runs_and_goal_space_masks(skill_dir):
 )
 def test_config_errors(skill_dir, kwargs, match):
     kwargs = {"skill": skill_dir, **kwargs}
-    if kwargs["method"] == "sac":
+    if kwargs["method"] == "sac" and kwargs["skill"] is skill_dir:
         kwargs.pop("skill")
     with pytest.raises(ValueError, match=match):
         downstream.make_config(preset="smoke", **kwargs)

@@ -220,3 +220,7 @@ def test_bad_inputs():
         gs.make_goal_space(("a", "b"), (0, 0), (1, 1), ((0,), (1,)), ("a", "b"), delta=("z",))
     with pytest.raises(ValueError, match=r"primitive \(2,\)"):
         gs.make_goal_space(("a", "b"), (0, 0), (1, 1), ((0,), (2,)), ("a", "b"))
+    with pytest.raises(ValueError, match=r"feature names must be unique; repeated: \['a'\]"):
+        gs.make_goal_space(("a", "a"), (0, 0), (1, 1), ((0,), (1,)), ("a", "b"))
+    with pytest.raises(ValueError, match=r"primitive names must be unique; repeated: \['p'\]"):
+        gs.make_goal_space(("a", "b"), (0, 0), (1, 1), ((0,), (1,)), ("p", "p"))

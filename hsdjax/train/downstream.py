@@ -97,6 +97,8 @@ class DownstreamConfig:
         if self.method == "sac":
             if self.goal_spaces:
                 raise ValueError("method 'sac' has no goal spaces; drop goal_spaces")
+            if self.skill is not None:  # silently ignoring it would hide a mistyped --method
+                raise ValueError("method 'sac' trains without skills; drop skill (--skills)")
             return
         if self.skill is None:
             raise ValueError(f"method {self.method!r} needs a pre-trained skill (skill=DIR)")

@@ -282,6 +282,8 @@ def report(
         isinstance(at_samples, bool) or not math.isfinite(at_samples) or at_samples < 0
     ):
         raise ValueError(f"at_samples={at_samples!r} must be a finite number of samples >= 0")
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise ValueError(f"out_dir {str(out_dir)!r} is a file; the report writes a directory")
     paths = [paths] if isinstance(paths, str | Path) else list(paths)
     missing = [str(p) for p in paths if not Path(p).exists()]
     if missing:
