@@ -14,6 +14,7 @@
 Every field of the pre-training and the high-level configurations is an option (`--batch-size`,
 `--num-envs`, ...); environment hyper-parameters go through `--env NAME=VALUE`. `pretrain` and
 `train` default to the `smoke` preset (tiny, for a CPU); `--preset paper` is the paper's.
+Bad input ends in one line naming the value (`HSDJAX_TRACEBACK=1` shows the traceback instead).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import argparse
 import ast
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -81,17 +83,11 @@ def cmd_pretrain(args, field_names: list[str]) -> int:
     if env_overrides:
         base = dict(preset(args.robot, args.preset).env_overrides)
         overrides["env_overrides"] = tuple(sorted({**base, **env_overrides}.items()))
-    try:
-        config = preset(args.robot, args.preset, **overrides)
-    except ValueError as e:
-        raise SystemExit(f"hsdjax pretrain: {e}") from None
+    config = preset(args.robot, args.preset, **overrides)
     print(f"pre-training {config.robot} ({config.preset}): {config.total_samples:,} samples, "
           f"{config.iterations * config.updates_per_iter:,} updates of batch {config.batch_size}, "
           f"{config.num_envs} environments", flush=True)  # fmt: skip
-    try:
-        result = pretrain(config, out_dir=args.out, resume=args.resume)
-    except ValueError as e:  # the run directory, --resume, the checkpoint: named in the message
-        raise SystemExit(f"hsdjax pretrain: {e}") from None
+    result = pretrain(config, out_dir=args.out, resume=args.resume)
     if result.evaluation is not None:
         success = result.evaluation["success"]
         print(f"done in {result.wall_clock_s:.0f} s: mean success {float(success.mean()):.2f} "
@@ -125,24 +121,18 @@ def cmd_train(args, field_names: list[str]) -> int:
             raise SystemExit(f"hsdjax train: --method {args.method} needs --skills DIR")
         skill = _skill_dir(args.skills)
     spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
-    try:
-        config = downstream.make_config(
-            args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=args.seeds,
-            goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every,
-            time_budget_min=args.time_budget_min, **overrides,
-        )  # fmt: skip
-    except ValueError as e:
-        raise SystemExit(f"hsdjax train: {e}") from None
+    config = downstream.make_config(
+        args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=args.seeds,
+        goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every,
+        time_budget_min=args.time_budget_min, **overrides,
+    )  # fmt: skip
     runs, run = config.runs(), config.run
     print(
         f"{args.method} on {config.robot}/{config.task} ({run.preset}): {len(runs)} runs x "
         f"{run.total_samples:,} samples, {run.num_envs} environments each",
         flush=True,
     )
-    try:
-        result = downstream.train(config, out_dir=args.out, resume=args.resume)
-    except ValueError as e:  # the run directory, --resume, the skill: named in the message
-        raise SystemExit(f"hsdjax train: {e}") from None
+    result = downstream.train(config, out_dir=args.out, resume=args.resume)
     if result.evaluations:
         means = result.evaluations[-1]["return_mean"]
         print(f"done in {result.wall_clock_s:.0f} s: final mean return per run "
@@ -153,10 +143,7 @@ def cmd_train(args, field_names: list[str]) -> int:
 def cmd_report(args) -> int:
     from hsdjax.train.report import report
 
-    try:
-        result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples)
-    except (ValueError, OSError) as e:
-        raise SystemExit(f"hsdjax report: {e}") from None
+    result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples)
     print(Path(result["table"]).read_text())
     print(f"wrote {result['table']}, {result['curves']}, {result['summary']}")
     return 0
@@ -174,27 +161,18 @@ def cmd_pipeline(args) -> int:
         overrides["seeds"] = args.seeds
     if args.train_time_budget_min is not None:
         overrides["train_time_budget_min"] = args.train_time_budget_min
-    try:
-        config = pipeline.preset(args.preset, robot=args.robot, **overrides)
-    except ValueError as e:
-        raise SystemExit(f"hsdjax pipeline: {e}") from None
+    config = pipeline.preset(args.preset, robot=args.robot, **overrides)
     print(f"pipeline {config.preset} for the {config.robot}: skills ({config.pretrain_preset}), "
           f"then {list(config.methods)} on {list(config.tasks)} with {config.seeds} seeds",
           flush=True)  # fmt: skip
-    try:
-        pipeline.run_pipeline(config, args.out)
-    except ValueError as e:
-        raise SystemExit(f"hsdjax pipeline: {e}") from None
+    pipeline.run_pipeline(config, args.out)
     return 0
 
 
 def cmd_plot(args) -> int:
     from hsdjax.train.plots import plot_run
 
-    try:
-        print(plot_run(args.run, args.out))
-    except (ValueError, OSError) as e:
-        raise SystemExit(f"hsdjax plot: {e}") from None
+    print(plot_run(args.run, args.out))
     return 0
 
 
@@ -258,7 +236,7 @@ def cmd_render(args) -> int:
         path = render.render_video(args.robot, args.task or "hurdles", args.out, steps=args.steps,
                                    seed=args.seed, width=args.width, height=args.height,
                                    camera=args.camera)  # fmt: skip
-    except (ValueError, render.RenderError) as e:
+    except render.RenderError as e:  # no OpenGL backend or video writer here
         raise SystemExit(f"hsdjax render: {e}") from None
     print(path)
     return 0
@@ -444,7 +422,12 @@ def main(argv=None) -> int:
         if name == command:
             extra = add_options(p)
     args = parser.parse_args(argv)
-    return COMMANDS[args.command][3](args, **extra)
+    try:
+        return COMMANDS[args.command][3](args, **extra)
+    except (ValueError, OSError) as e:  # bad input or paths: the message names the value
+        if os.environ.get("HSDJAX_TRACEBACK"):
+            raise
+        raise SystemExit(f"hsdjax {args.command}: {e}") from None
 
 
 if __name__ == "__main__":

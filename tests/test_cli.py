@@ -181,3 +181,10 @@ def test_a_command_help_shows_its_defaults(capsys):
         main(["rollout", "--help"])
     text = capsys.readouterr().out
     assert "parallel environments (default: 64)" in text
+
+
+def test_hsdjax_traceback_shows_the_error_itself(tmp_path, monkeypatch):
+    missing = str(tmp_path / "nowhere")
+    monkeypatch.setenv("HSDJAX_TRACEBACK", "1")
+    with pytest.raises(ValueError, match="no such file or directory"):
+        main(["report", missing, "--out", str(tmp_path / "r")])
