@@ -343,7 +343,7 @@ def _add_plot(p: argparse.ArgumentParser) -> dict:
 
 def _add_rollout(p: argparse.ArgumentParser) -> dict:
     p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
-    p.add_argument("--envs", type=int, default=64, help="parallel environments")
+    p.add_argument("--envs", "--num-envs", type=int, default=64, help="parallel environments")
     p.add_argument("--steps", type=int, default=200, help="control steps per environment")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the resets")
     return {}

@@ -87,6 +87,8 @@ SKILL = str(Path(__file__).parents[1] / "docs/results/walker_cpu_skill")  # a Wa
         (["pretrain", "--env", "subsets=5"], ["subsets=5", "0=height"]),
         (["pretrain", "--discount", "abc"], ["discount='abc'"]),
         (["pretrain", "--tau", "True"], ["tau=True"]),
+        (["train", "--method", "hsd3", "--skills", SKILL, "--tau", "True"], ["tau", "True"]),
+        (["train", "--method", "sac", "--forward-bonus", "abc"], ["forward_bonus='abc'"]),
         (["train", "--method", "hsd3", "--skills", SKILL, "--batch-size", "1000000"],
          ["batch_size=1000000 exceeds buffer_size"]),
         (["train", "--method", "sac", "--resume"], ["--resume: no checkpoint found"]),

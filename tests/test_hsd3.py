@@ -443,6 +443,8 @@ def test_config_and_batch_validation(agent, state):
         ({"target_entropy_factor_c": float("inf")}, "target_entropy_factor_c"),
         ({"hidden": 0}, "hidden"),
         ({"matmul_dtype": jnp.float16}, "matmul_dtype"),
+        ({"tau": True}, "tau must be a number, got True"),  # True == 1 would pass (0, 1]
+        ({"alpha_lr": "1e-4"}, "alpha_lr must be a number, got '1e-4'"),
     ):
         with pytest.raises(ValueError, match=match):
             HSD3Config(**kwargs)

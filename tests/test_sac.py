@@ -129,6 +129,10 @@ def test_config_validation_errors():
         SACConfig(init_alpha=0.0)
     with pytest.raises(ValueError, match="hidden"):
         SACConfig(hidden=0)
+    with pytest.raises(ValueError, match="tau must be a number, got True"):
+        SACConfig(tau=True)
+    with pytest.raises(ValueError, match="target_entropy must be a number, got 'x'"):
+        SACConfig(target_entropy="x")
     with pytest.raises(ValueError, match="matmul_dtype"):
         SACConfig(matmul_dtype=jnp.float16)
     with pytest.raises(ValueError, match="action_dim"):

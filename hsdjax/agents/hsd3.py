@@ -147,6 +147,10 @@ class HSD3Config:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
+        sac.check_real_numbers(self, (
+            "discount", "tau", "task_lr", "subgoal_lr", "critic_lr", "alpha_lr", "init_alpha_d",
+            "init_alpha_c", "target_entropy_factor_d", "target_entropy_factor_c",
+        ))  # fmt: skip
         if not (isinstance(self.discount, int | float) and 0.0 <= self.discount <= 1.0):
             raise ValueError(f"discount must be in [0, 1], got {self.discount!r}")
         if not (isinstance(self.tau, int | float) and 0.0 < self.tau <= 1.0):

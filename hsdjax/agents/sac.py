@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Mapping
 from typing import Any
 
@@ -48,6 +49,15 @@ def _static(default: Any) -> Any:
     return struct.field(pytree_node=False, default=default)
 
 
+def check_real_numbers(config: Any, names: tuple[str, ...]) -> None:
+    """Each field in `names` is a real number: a bool (`True` passes `0 < tau <= 1`) or a string
+    is named here rather than tripping a comparison or slipping through one."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"{name} must be a number, got {value!r}")
+
+
 @struct.dataclass
 class SACConfig:
     """SAC hyper-parameters (static: they shape the networks and are closed over by jit)."""
@@ -64,6 +74,11 @@ class SACConfig:
     matmul_dtype: Any = _static(None)  # None/float32, or jnp.bfloat16 for bf16 matmuls
 
     def __post_init__(self) -> None:
+        check_real_numbers(
+            self, ("discount", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha")
+        )
+        if self.target_entropy is not None:
+            check_real_numbers(self, ("target_entropy",))
         if not 0.0 <= self.discount <= 1.0:
             raise ValueError(f"discount must be in [0, 1], got {self.discount}")
         if not 0.0 < self.tau <= 1.0:

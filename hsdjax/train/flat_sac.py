@@ -151,16 +151,9 @@ class FlatSACConfig:
                 f"one step stores num_envs={self.num_envs} transitions, more than "
                 f"buffer_size={self.buffer_size}"
             )
-        for name in ("discount", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha",
-                     "forward_bonus"):  # fmt: skip
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ValueError(f"{name}={value!r} must be a number")
-        if not math.isfinite(self.forward_bonus):
-            raise ValueError(f"forward_bonus={self.forward_bonus!r} must be finite")
-        te = self.target_entropy
-        if te is not None and (isinstance(te, bool) or not isinstance(te, int | float)):
-            raise ValueError(f"target_entropy={te!r} must be None or a number")
+        fb = self.forward_bonus
+        if isinstance(fb, bool) or not isinstance(fb, int | float) or not math.isfinite(fb):
+            raise ValueError(f"forward_bonus={fb!r} must be a finite number")
         check_env_overrides(self)
         check_dtypes(self)
         self.agent_config()  # SACConfig checks learning rates, temperature, discount, tau
