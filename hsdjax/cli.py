@@ -246,8 +246,13 @@ def _add_pretrain(p: argparse.ArgumentParser) -> dict:
     from hsdjax.train.pretrain import SkillPretrainConfig
 
     p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
-    p.add_argument("--preset", default="smoke",
-                   choices=["paper", "paper_parallel", "fast", "smoke"])  # fmt: skip
+    p.add_argument(
+        "--preset",
+        default="smoke",
+        choices=["paper", "paper_parallel", "fast", "smoke"],
+        help="smoke: tiny, for a CPU; paper: Table 3; paper_parallel: Table 3's schedule on "
+        "1000/5000 environments; fast: 4,096 environments, for a GPU",
+    )
     p.add_argument("--out", required=True, help="run directory (metrics, checkpoints, skill)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.add_argument("--env", action="append", metavar="NAME=VALUE",
@@ -268,7 +273,8 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
         "--preset",
         default="smoke",
         choices=["paper", "parallel", "smoke"],
-        help="smoke: tiny, for a CPU; paper: Table 5; parallel: many environments",
+        help="smoke: tiny, for a CPU; paper: Table 5 and appendix E; parallel: 64 environments "
+        "per run, the same updates per sample, for a GPU",
     )
     p.add_argument(
         "--skills", default=None, help="pre-training run directory (or its skill/); not for sac"
