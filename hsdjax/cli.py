@@ -431,7 +431,7 @@ def main(argv=None) -> int:
     try:
         return COMMANDS[args.command][3](args, **extra)
     except (ValueError, OSError) as e:  # bad input or paths: the message names the value
-        if os.environ.get("HSDJAX_TRACEBACK"):
+        if os.environ.get("HSDJAX_TRACEBACK", "0") not in ("", "0"):
             raise
         raise SystemExit(f"hsdjax {args.command}: {e}") from None
 
