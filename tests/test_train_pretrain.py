@@ -555,3 +555,26 @@ def test_evaluation_goals_are_never_cut_short_by_chance():
     assert trainer.eval_env.config.resample_prob == 0.0
     assert trainer.eval_env.config == dataclasses.replace(trainer.env.config, resample_prob=0.0)
     assert trainer.eval_env.model is trainer.env.model  # the same compiled scene
+
+
+def test_cached_resets_are_refreshed_with_fewer_steps_per_iteration_than_refresh_period():
+    # paper_parallel takes one step per iteration; the refresh (every refresh_period steps of
+    # the run) must still come, or every reset reuses the state drawn at init. horizon 1 and
+    # reset_interval 1 make every step a hard reset, so qpos is a start state after each step.
+    config = preset("walker", "smoke", num_envs=2, steps_per_iter=1, refresh_period=2,
+                    buffer_size=64, batch_size=8, warmup_samples=10**6,
+                    env_overrides=(("horizon", 1), ("reset_interval", 1)))  # fmt: skip
+    trainer = make_pretrain(config, devices=jax.devices()[:1])
+    ts = trainer.init(jax.random.PRNGKey(0))
+    ts = ts.replace(  # one device's view, as in local_chunk
+        replay=ts.replay.replace(insert_pos=ts.replay.insert_pos[0], size=ts.replay.size[0]),
+        key=ts.key[0],
+    )
+    collect = jax.jit(trainer.collect)
+    starts = []
+    for _ in range(3):
+        ts, _ = collect(ts)
+        starts.append(np.asarray(ts.envs.data.qpos))
+    # Steps 0 and 1 reset from the cache drawn at init; the refresh after step 1 replaces it.
+    np.testing.assert_array_equal(starts[0], starts[1])
+    assert not np.allclose(starts[2], starts[0])

@@ -180,9 +180,10 @@ def _preset(robot: str, name: str) -> SkillPretrainConfig:
             num_envs=1000 if walker else 5000, steps_per_iter=1,
         )  # fmt: skip
     if name == "fast":
-        # Massively parallel: 4096 environments, larger batches, 4x fewer updates of 4x the
-        # batch (the same number of sampled transitions per update as `paper`), for about 4x
-        # the paper's samples in a fraction of its wall-clock.
+        # Massively parallel: 4096 environments and larger batches. Walker: 128k updates of
+        # batch 1024 (paper: 500k of 256, about the same transitions sampled in all) on 3.3x the
+        # paper's samples; Humanoid: 384k of 2048 (paper: 1.85M of 1024) on 1.06x its samples.
+        # Both reuse each sample 4 times (paper: 12.8 and 10.2), in a fraction of the time.
         return SkillPretrainConfig(
             robot=robot, preset=name,
             num_envs=4096, steps_per_iter=2 if walker else 4,
@@ -395,8 +396,12 @@ class Pretrainer:
             return (nxt, key), (transition, episode)
 
         key, k_collect = jax.random.split(ts.key)
+        # The refresh schedule counts steps over the whole run, not within the iteration: with
+        # fewer steps per iteration than refresh_period (paper_parallel takes 1) a per-iteration
+        # count never reached it, and every reset reused the state drawn at init.
+        t0 = ts.samples // cfg.num_envs
         (states, _), (transitions, episode) = jax.lax.scan(
-            one, (ts.envs, k_collect), jnp.arange(cfg.steps_per_iter)
+            one, (ts.envs, k_collect), t0 + jnp.arange(cfg.steps_per_iter)
         )
         flat = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), transitions)
         stats = {
