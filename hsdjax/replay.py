@@ -10,9 +10,9 @@ decision list), so the buffer does not check for NaN. Callers that must skip som
 vectorized step (e.g. reset bookkeeping steps) pass a ``where`` mask to ``add``.
 
 Memory per transition, as computed by ``bytes_per_transition`` for the Walker pre-training
-transition (obs 73 floats, action 6, reward 1, next_obs 73, goal features 7, terminal flag as bool):
-641 bytes in float32 and 321 bytes in bfloat16, i.e. about 1.92 GB and 0.96 GB for the 3M-transition
-buffer of Table 3.
+transition (obs 73 floats, action 6, reward 1, next_obs 73, goal features 7, and the terminal,
+reached and goal-done flags as floats): 652 bytes in float32 and 326 bytes in bfloat16, i.e. about
+1.96 GB and 0.98 GB for the 3M-transition buffer of Table 3.
 """
 
 from __future__ import annotations

@@ -107,17 +107,22 @@ def test_keep_float32_entries_survive_bf16_storage_exactly():
 
 
 def test_walker_bytes_per_transition_matches_docstring():
+    # The Walker pre-training transition (hsdjax/train/pretrain.py, _transition_example).
     walker = {
         "obs": jnp.zeros((73,)),
         "action": jnp.zeros((6,)),
         "reward": jnp.zeros(()),
         "next_obs": jnp.zeros((73,)),
-        "terminal": jnp.zeros((), jnp.bool_),
+        "terminal": jnp.zeros(()),
+        "reached": jnp.zeros(()),
+        "goal_done": jnp.zeros(()),
         "goal_features": jnp.zeros((7,)),
     }
-    assert replay.bytes_per_transition(walker) == 641
-    assert replay.bytes_per_transition(walker, jnp.bfloat16) == 321
-    assert "641 bytes in float32 and 321 bytes in bfloat16" in " ".join(replay.__doc__.split())
+    assert replay.bytes_per_transition(walker) == 652
+    assert replay.bytes_per_transition(walker, jnp.bfloat16) == 326
+    assert "652 bytes in float32 and 326 bytes in bfloat16" in " ".join(replay.__doc__.split())
+    flags = {"obs": jnp.zeros((3,)), "terminal": jnp.zeros((), jnp.bool_)}  # bools stay 1 byte
+    assert replay.bytes_per_transition(flags, jnp.bfloat16) == 3 * 2 + 1
 
 
 def test_bad_inputs_raise_clear_errors():

@@ -6,9 +6,10 @@ part of the observation), the flat SAC baseline, and, through the pure pieces (`
 factorized action space needs its own losses.
 
 Conventions:
-- ``terminal = 1`` means the episode really ended (fall, hard reset): do NOT bootstrap. Goals that
-  end by horizon or by being reached are not terminal; the critic bootstraps across goal switches
-  (spec 1.6).
+- ``terminal = 1`` means the episode really ended (an invalid state): do NOT bootstrap. Goals that
+  end by horizon or by being reached are not terminal; in pre-training the critic bootstraps at
+  the successor under the goal being pursued (the environment's ``next_obs``, not the post-reset
+  observation with the new goal; a deliberate deviation listed in the README).
 - Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = the published
   code's polyak 0.995).
 - Defaults follow the appendix's Table 3 (all learning rates 1e-3, initial alpha 0.1, hidden 1024,

@@ -535,6 +535,8 @@ class HSD3Trainer(SingleRunTrainer):
 
         done = nxt.done > 0
         ep_ret = ep_ret + reward
+        # Every finished episode, time limits included (reference 5.2's wording; the released
+        # code skips timeouts, see the README's deviations).
         bandit = bandit.add(done, option.subset, ep_ret)
         stats = {
             "reward": jnp.sum(reward),
