@@ -242,14 +242,18 @@ def cmd_render(args) -> int:
     return 0
 
 
-def _add_pretrain(p: argparse.ArgumentParser) -> dict:
-    from hsdjax.train.pretrain import SkillPretrainConfig
-
+def _robot_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+
+
+def _add_pretrain(p: argparse.ArgumentParser) -> dict:
+    from hsdjax.train.pretrain import PRESET_NAMES, SkillPretrainConfig
+
+    _robot_option(p)
     p.add_argument(
         "--preset",
         default="smoke",
-        choices=["paper", "paper_parallel", "fast", "smoke"],
+        choices=PRESET_NAMES,
         help="smoke: tiny, for a CPU; paper: Table 3; paper_parallel: Table 3's schedule on "
         "1000/5000 environments; fast: 4,096 environments, for a GPU",
     )
@@ -264,15 +268,15 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
     from hsdjax.envs import BENCHMARK_TASKS
     from hsdjax.train.downstream import METHODS
     from hsdjax.train.flat_sac import FlatSACConfig
-    from hsdjax.train.hsd3 import HSD3TrainConfig
+    from hsdjax.train.hsd3 import PRESET_NAMES, HSD3TrainConfig
 
-    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    _robot_option(p)
     p.add_argument("--task", default="hurdles", choices=list(BENCHMARK_TASKS), help="task")
     p.add_argument("--method", default="hsd3", choices=list(METHODS), help="method")
     p.add_argument(
         "--preset",
         default="smoke",
-        choices=["paper", "parallel", "smoke"],
+        choices=PRESET_NAMES,  # SAC's presets have the same names (flat_sac.PRESET_NAMES)
         help="smoke: tiny, for a CPU; paper: Table 5 and appendix E; parallel: 64 environments "
         "per run, the same updates per sample, for a GPU",
     )
@@ -320,7 +324,7 @@ def _add_report(p: argparse.ArgumentParser) -> dict:
 def _add_pipeline(p: argparse.ArgumentParser) -> dict:
     from hsdjax.train.pipeline import PIPELINE_PRESETS
 
-    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    _robot_option(p)
     p.add_argument(
         "--preset", default="tiny", choices=list(PIPELINE_PRESETS), help="pipeline preset"
     )
@@ -348,7 +352,7 @@ def _add_plot(p: argparse.ArgumentParser) -> dict:
 
 
 def _add_rollout(p: argparse.ArgumentParser) -> dict:
-    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    _robot_option(p)
     p.add_argument("--envs", "--num-envs", type=int, default=64, help="parallel environments")
     p.add_argument("--steps", type=int, default=200, help="control steps per environment")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the resets")
@@ -358,7 +362,7 @@ def _add_rollout(p: argparse.ArgumentParser) -> dict:
 def _add_render(p: argparse.ArgumentParser) -> dict:
     from hsdjax.envs import TASKS
 
-    p.add_argument("--robot", default="walker", choices=["walker", "humanoid"], help="robot")
+    _robot_option(p)
     p.add_argument("--task", default=None, choices=list(TASKS),
                    help="the task to roll out (default hurdles)")  # fmt: skip
     p.add_argument("--out", required=True,

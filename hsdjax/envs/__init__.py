@@ -90,12 +90,12 @@ def make(robot: str, task: str = "pretrain", **overrides) -> RobotEnv:
 def make_config(robot: str, task: str = "pretrain", **overrides):
     """The configuration `make` would build the environment with, checked, without building it
     (the trainers check `--env` overrides with it before anything compiles)."""
-    get_robot(robot)
+    robot_desc = get_robot(robot)
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; valid tasks: {list(TASKS)}")
     if task == "pretrain":
         config = _with_overrides(PretrainConfig.for_robot(robot), overrides, f"{robot}/{task}")
-        config.validate(subset_names(get_robot(robot).goal_space))
+        config.validate(subset_names(robot_desc.goal_space))
         return config
     config_cls = task_classes(task)[1]
     default = config_cls.for_robot(robot) if hasattr(config_cls, "for_robot") else config_cls()
