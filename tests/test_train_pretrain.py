@@ -508,6 +508,28 @@ def test_pretrain_rejects_bad_config_before_compiling(tmp_path, monkeypatch):
     assert not (tmp_path / "checkpoints").exists()
 
 
+def test_a_build_that_fails_leaves_a_directory_the_same_command_can_use(tmp_path, monkeypatch):
+    """An interrupted compile (Ctrl-C, out of memory) must not leave `checkpoints/` behind: a
+    new run would refuse the directory and `--resume` would find nothing to resume."""
+    from hsdjax.train.checkpoint import check_run_dir
+
+    def interrupted(config):
+        raise KeyboardInterrupt
+
+    # `hsdjax.train.pretrain` names the function; the module is reached through sys.modules.
+    monkeypatch.setattr(sys.modules["hsdjax.train.pretrain"], "make_pretrain", interrupted)
+    run = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(preset("walker", "smoke"), out_dir=run)
+    assert not (run / "checkpoints").exists()
+    # A directory an older version left that way does not block a new run either.
+    (run / "checkpoints").mkdir(parents=True)
+    check_run_dir(run, resume=False)
+    (run / "checkpoints" / "3").mkdir()
+    with pytest.raises(ValueError, match=r"already holds a run \(checkpoints\)"):
+        check_run_dir(run, resume=False)
+
+
 def test_exports():
     assert set(PRESET_NAMES) == {"paper", "paper_parallel", "fast", "smoke"}
     assert callable(pretrain) and pretrain.__name__ == "pretrain"

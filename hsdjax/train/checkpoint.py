@@ -344,7 +344,10 @@ def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
         if not has_checkpoint(out):
             raise ValueError(f"--resume: no checkpoint found under {out}")
         return
-    held = [name for name in RUN_FILES if (out / name).exists()]
+    # An empty checkpoints/ (a run stopped before its first save, by an older version) holds
+    # nothing to resume, so it does not block a new run either.
+    held = [name for name in RUN_FILES if (out / name).exists()
+            and (name != "checkpoints" or has_checkpoint(out))]  # fmt: skip
     if held:
         raise ValueError(
             f"{out} already holds a run ({', '.join(held)}): pass --resume to continue it, or "

@@ -672,7 +672,9 @@ def pretrain(
     config.validate()
     out = Path(out_dir) if out_dir is not None else None
     check_run_dir(out, resume)  # before anything compiles
-    ckpt = Checkpointer(out / "checkpoints") if out is not None else None
+    # A new run's directory is made once the programs are built: a build that fails or is
+    # interrupted leaves nothing behind that would block the same command run again.
+    ckpt = Checkpointer(out / "checkpoints") if resume else None
     if resume:
         if ckpt.latest_step() is None:
             raise ValueError(f"--resume: no complete checkpoint under {out}")
@@ -683,6 +685,8 @@ def pretrain(
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
     trainer = trainer or make_pretrain(config)
+    if ckpt is None and out is not None:
+        ckpt = Checkpointer(out / "checkpoints")
     # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
     # operation separately, which takes longer than the whole program.
     state = trainer.init_jit(jax.random.PRNGKey(config.seed))
