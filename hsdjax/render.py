@@ -152,6 +152,7 @@ class Trajectory:
     qpos: jax.Array  # (T, nq)
     qvel: jax.Array  # (T, nv)
     torso: jax.Array  # (T, 3) torso position
+    extent: jax.Array  # (T, 2) the x span the robot's geoms may touch (tasks' `robot_extent`)
     course: Any  # the task's course pytree with a leading T axis, or None (pre-training)
 
     def __len__(self) -> int:
@@ -171,7 +172,12 @@ def _course(state) -> Any:
 def record(env, state) -> Trajectory:
     """The `Trajectory` fields of a State (one environment, or stacked along a time axis)."""
     data = state.data
-    return Trajectory(data.qpos, data.qvel, data.xpos[..., _torso_id(env), :], _course(state))
+    torso = data.xpos[..., _torso_id(env), :]
+    if hasattr(env, "robot_extent"):
+        extent = env.robot_extent(data)
+    else:  # pre-training: no course, nothing placed by it
+        extent = jnp.stack([torso[..., 0], torso[..., 0]], axis=-1)
+    return Trajectory(data.qpos, data.qvel, torso, extent, _course(state))
 
 
 def as_trajectory(env, states) -> Trajectory:
@@ -408,14 +414,16 @@ def _arranged(env, traj: Trajectory):
         return None, np.zeros(len(traj))
     ids = np.asarray(env.pool_ids, int)
 
-    def one(course, x):
+    def one(course, x, extent):
         ground = env.surface_height(course, x)
         if len(ids) == 0:
             return jnp.zeros((0, 3)), jnp.zeros((0, 3)), ground
-        m = env.arrange(env.model, course, x)
+        m = env.arrange(env.model, course, x, extent)
         return m.geom_pos[ids], m.geom_size[ids], ground
 
-    pos, size, ground = jax.device_get(jax.jit(jax.vmap(one))(traj.course, traj.torso[:, 0]))
+    pos, size, ground = jax.device_get(
+        jax.jit(jax.vmap(one))(traj.course, traj.torso[:, 0], traj.extent)
+    )
     return (np.asarray(pos, float), np.asarray(size, float)), np.asarray(ground, float)
 
 

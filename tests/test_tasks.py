@@ -26,6 +26,7 @@ and the reference, typed in here.
 
 from __future__ import annotations
 
+import copy
 import functools
 import os
 
@@ -338,7 +339,8 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
 
     def one_step(model, course, s):
         d = mjx.make_data(model, impl="jax").replace(**s)
-        d = mjx.step(env.arrange(model, course, env.torso_x(d)), d)
+        pose = mjx.kinematics(model, d)  # where the steps go: under the robot
+        d = mjx.step(env.arrange(model, course, env.torso_x(pose), env.robot_extent(pose)), d)
         dist = d._impl.contact.dist
         deepest = jnp.sort(jnp.where(dist < 0, dist, jnp.inf))[:cap]  # the active ones, sorted
         return {k: getattr(d, k) for k in fields}, deepest
@@ -368,8 +370,11 @@ def test_contact_cap_keeps_the_physics_on_stairs(robot):
     np.testing.assert_array_equal(np.isfinite(active_c), np.isfinite(active_a))
     np.testing.assert_allclose(np.where(np.isfinite(active_a), active_c, 0),
                                np.where(np.isfinite(active_a), active_a, 0), atol=1e-6)  # fmt: skip
-    np.testing.assert_allclose(qc, qa, atol=1e-5)
-    np.testing.assert_allclose(vc, va, rtol=1e-4, atol=1e-3)
+    # With the same active contacts, what remains is the solver's: 4 Newton iterations (the
+    # XMLs' setting) do not converge, and the uncapped problem has more (inactive) rows, so a
+    # Humanoid on the steps lands up to ~3e-3 apart in one velocity of up to ~50 (1e-4 of it).
+    np.testing.assert_allclose(qc, qa, atol=5e-5)
+    np.testing.assert_allclose(vc, va, rtol=1e-4, atol=5e-3)
 
 
 @pytest.mark.parametrize("robot", robots("pole_balance"))
@@ -552,7 +557,7 @@ def geometry_of_pool(env, final, row):
     pos = np.asarray(final.data.geom_xpos[row])[env.pool_ids]
     course = jax.tree.map(lambda a: jnp.asarray(a[row]), final.task.course)
     data = jax.tree.map(lambda a: jnp.asarray(a[row]), final.data)
-    model = env.arrange(env.model, course, env.torso_x(data))
+    model = env.arrange(env.model, course, env.torso_x(data), env.robot_extent(data))
     return pos, np.asarray(model.geom_size)[env.pool_ids]
 
 
@@ -564,6 +569,47 @@ def test_one_slot_pool_holds_the_nearest_obstacle():
     for x, expected in [(-3.0, 0), (5.9, 0), (6.1, 1), (10.4, 1), (10.6, 2), (40.0, 2)]:
         got = TaskEnv.nearest(xs, count_behind(xs, jnp.float32(x)), jnp.float32(x))
         assert int(got) == expected, (x, int(got))
+
+
+def test_stairs_pool_holds_the_step_a_leg_stretched_ahead_touches():
+    """A valid Walker pose at the end of a 0.5 m step with the left leg raised forward. In the
+    whole course as MuJoCo C geoms (every step a box), that leg touches the third step ahead;
+    the pool must hold that step, where the leg touches it too. (Placed around the torso, the
+    5 slots reached only 1 m past the torso's piece, and this step was missing.)"""
+    env = envs.make("walker", "stairs", step_length=(0.5, 0.5))
+    course = jax.tree.map(np.asarray, jax.jit(env.sample_course)(jax.random.PRNGKey(0)))
+    qpos = np.array([1.336, 3.998, 0.005, 1.201, -0.964, -0.651, 1.509, -0.216, -0.012])
+    step = 4  # x in [5.0, 5.5], top 1.0
+    centre = (course.start[step] + course.length[step] / 2, 0.0, course.height[step] / 2)
+    size = (course.length[step] / 2, 8.0, course.height[step] / 2)
+
+    def leg_distance(model, box):  # signed distance (< 0: inside) of the left leg to geom `box`
+        data = mujoco.MjData(model)
+        data.qpos[:] = qpos
+        mujoco.mj_kinematics(model, data)
+        legs = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+                for g in ("left_leg", "left_foot")]  # fmt: skip
+        return min(mujoco.mj_geomDistance(model, data, g, box, 1.0, None) for g in legs)
+
+    spec = env.scene_spec(env.robot)
+    spec.worldbody.add_geom(name="whole_course_step", type=mujoco.mjtGeom.mjGEOM_BOX,
+                            pos=list(map(float, centre)), size=list(map(float, size)))  # fmt: skip
+    whole = spec.compile()
+    box = mujoco.mj_name2id(whole, mujoco.mjtObj.mjOBJ_GEOM, "whole_course_step")
+    assert leg_distance(whole, box) < 0  # the premise: the leg is inside that step
+
+    pose = mjx.make_data(env.model, impl="jax").replace(qpos=jnp.asarray(qpos, jnp.float32))
+    pose = mjx.kinematics(env.model, pose)
+    placed = env.arrange(env.model, jax.tree.map(jnp.asarray, course), env.torso_x(pose),
+                         env.robot_extent(pose))  # fmt: skip
+    pooled = copy.copy(env.mj_model)
+    ids = env.pool_ids
+    pooled.geom_pos[ids] = np.asarray(placed.geom_pos)[ids]
+    pooled.geom_size[ids] = np.asarray(placed.geom_size)[ids]
+    slot = [g for g in ids if np.allclose(pooled.geom_pos[g], centre, atol=1e-5)]
+    assert len(slot) == 1, "the pool does not hold the step under the leg"
+    np.testing.assert_allclose(pooled.geom_size[slot[0]], size, atol=1e-5)
+    assert leg_distance(pooled, slot[0]) < 0
 
 
 @pytest.mark.parametrize("robot,task", pairs(OBSTACLE_TASKS))

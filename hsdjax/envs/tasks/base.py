@@ -11,7 +11,9 @@ i mod K, so a geom the robot touches never jumps while it is within reach. Hurdl
 whose obstacles are at least 2.5 m apart, have one slot: the obstacle nearest to the torso, which
 switches midway between two (>= 1.25 m from both, 1.5 m at the default spacing), where no robot
 geom low enough for a hurdle or high enough for a bar reaches; every pool geom costs one contact
-pair per robot geom in every step, touched or not.
+pair per robot geom in every step, touched or not. Stairs and Gaps, whose pieces can be 0.5 m
+long, hold the pieces from the one under the robot's rearmost point on (`robot_extent`), not
+around the torso: a leg stretched forward reaches more than a step ahead.
 
 Why model fields rather than mocap bodies: obstacles change size as well as position (Gaps'
 platforms, Stairs' steps), which mocap cannot express, and MJX reads `geom_size` at run time
@@ -45,6 +47,9 @@ CORRIDOR_HALF_WIDTH = 8.0  # reference 3.1: obstacles and side walls span y in [
 BACK_WALL_X = -4.0
 PARK_Z = -50.0  # pool geoms with no obstacle to show wait here, out of everyone's reach
 OBSTACLE_RGBA = (0.8, 0.3, 0.3, 1.0)
+# How far beyond its bounding spheres a robot geom may move within one control step: the pool is
+# placed once per control step (5 substeps, 25 ms), for the robot's extent at the step's start.
+EXTENT_SLACK = 0.1
 # Contact bits: robot geoms have contype 1 / conaffinity 0 (no self-collision); the corridor's
 # walls only meet the robot's trunk (bit 4), so they cost a few contact pairs, not one per geom.
 WALL_BIT = 4
@@ -86,7 +91,8 @@ class TaskEnv(RobotEnv):
     Subclass hooks:
       build(spec): add the task's geoms and bodies to the robot's `MjSpec`.
       sample_course(key): the course pytree of one episode.
-      arrange(model, course, x): the model with the pool geoms placed for torso x (default: as is).
+      arrange(model, course, x, extent): the model with the pool geoms placed for torso x and
+        the robot's `robot_extent` (default: as is).
       passed(course, x): how many rewarded positions lie behind torso x (default 0).
       extra(data, course, progress): S^+.
       outcome(data, course, events, features): (task reward, ended, failed) of a step beyond
@@ -117,6 +123,7 @@ class TaskEnv(RobotEnv):
         self._robot_geoms = np.flatnonzero(
             (m.geom_bodyid > 0) & (m.geom_bodyid < robot.mj_model.nbody)
         )
+        self._robot_rbound = m.geom_rbound[self._robot_geoms].astype(np.float32)
         self.spec = EnvSpec(
             robot=robot.name,
             task=self.name,
@@ -214,7 +221,7 @@ class TaskEnv(RobotEnv):
     def sample_course(self, key: jax.Array) -> Any:
         raise NotImplementedError
 
-    def arrange(self, model: mjx.Model, course: Any, x: jax.Array) -> mjx.Model:
+    def arrange(self, model: mjx.Model, course: Any, x: jax.Array, extent: jax.Array) -> mjx.Model:
         return model
 
     def passed(self, course: Any, x: jax.Array) -> jax.Array:
@@ -240,6 +247,15 @@ class TaskEnv(RobotEnv):
 
     def torso_x(self, data: mjx.Data) -> jax.Array:
         return data.xpos[self.robot.body_ids[0], 0]
+
+    def robot_extent(self, data: mjx.Data) -> jax.Array:
+        """[rearmost, foremost] world x that a robot geom may touch before the next control
+        step, (..., 2): each geom's centre -/+ its bounding radius and `EXTENT_SLACK`. Pools of
+        short pieces (Stairs, Gaps) place the pieces under this span, not around the torso: a
+        leg can reach further ahead of the torso than a step is long."""
+        x = data.geom_xpos[..., self._robot_geoms, 0]
+        reach = self._robot_rbound + EXTENT_SLACK
+        return jnp.stack([jnp.min(x - reach, axis=-1), jnp.max(x + reach, axis=-1)], axis=-1)
 
     def goal_features(self, data: mjx.Data, course: Any) -> jax.Array:
         """S^g; on uneven ground (Stairs) the torso height is taken above the surface under it."""
@@ -294,7 +310,8 @@ class TaskEnv(RobotEnv):
         task: TaskState = state.task
         course = task.course
 
-        model = self.arrange(self.model, course, self.torso_x(state.data))
+        model = self.arrange(self.model, course, self.torso_x(state.data),
+                             self.robot_extent(state.data))  # fmt: skip
         data, events = physics.control_step(model, state.data, action, self.substeps, self.monitor)
         features = self.goal_features(data, course)
         physics_ok, fallen = self.is_valid(data, features)

@@ -36,7 +36,10 @@ from hsdjax.envs.tasks.hurdles import parked
 PLATFORM_HALF_THICKNESS = 0.1
 LAVA_DEPTH = 0.05
 COURSE_START = 4.0
-POOL = 4  # platforms: two behind the next platform start, that one and the one after it
+# Platforms from the one at or behind the robot's rearmost point (`robot_extent`) on: at least
+# 0.7 m from one platform's start to the next, so 4 cover at least 2.1 m from that point. A
+# platform missing under a foot would be lava there.
+POOL = 4
 PLATFORM_LENGTH = {"walker": (0.5, 2.5), "humanoid": (1.0, 2.5)}
 
 
@@ -137,8 +140,9 @@ class Gaps(TaskEnv):
     def passed(self, course, x):
         return count_behind(course.platform_start, x)
 
-    def arrange(self, model, course, x):
-        idx, valid = self.window(self.passed(course, x), POOL, 2, self.config.num_platforms)
+    def arrange(self, model, course, x, extent):
+        rearmost = count_behind(course.platform_start, extent[0]) - 1  # -1: the start platform
+        idx, valid = self.window(rearmost, POOL, 0, self.config.num_platforms)
         j = jnp.clip(idx, 0, self.config.num_platforms - 1)
         length = course.platform_length[j]
         pos = jnp.stack([course.platform_start[j] + length / 2, jnp.zeros_like(length),

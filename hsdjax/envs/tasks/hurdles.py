@@ -82,7 +82,7 @@ class Hurdles(ObstacleLine):
         x = sample_line(k_x, c.num_obstacles, FIRST_OFFSET, c.spacing)
         return HurdleCourse(x, uniform(k_h, c.num_obstacles, c.half_height))
 
-    def arrange(self, model, course, x):
+    def arrange(self, model, course, x, extent):  # obstacles >= 3 m apart: follows the torso
         i = self.nearest(course.x, self.passed(course, x), x)[None]
         pos, size = hurdle_geom(course.x[i], course.half_height[i])
         return self.place(model, self.pool_ids, pos, size)

@@ -83,7 +83,7 @@ class HurdlesLimbo(ObstacleLine):
         h, b = uniform(k_h, n, c.half_height), uniform(k_b, n, c.bar_height)
         return MixedCourse(x, jnp.where(jnp.arange(n) % 2 == 0, h, b))
 
-    def arrange(self, model, course, x):
+    def arrange(self, model, course, x, extent):  # obstacles >= 3 m apart: follows the torso
         idx, valid = self.window(self.passed(course, x), POOL, 1, self.config.num_obstacles)
         hurdle, bar = idx[0], idx[1]  # even and odd index of the window
         h_pos, h_size = hurdle_geom(course.x[hurdle][None], course.size[hurdle][None])

@@ -82,7 +82,7 @@ class Limbo(ObstacleLine):
         x = sample_line(k_x, c.num_obstacles, FIRST_OFFSET, c.spacing)
         return BarCourse(x, uniform(k_h, c.num_obstacles, c.bar_height))
 
-    def arrange(self, model, course, x):
+    def arrange(self, model, course, x, extent):  # obstacles >= 3 m apart: follows the torso
         i = self.nearest(course.x, self.passed(course, x), x)[None]
         return self.place(model, self.pool_ids, bar_geom(course.x[i], course.height[i]))
 

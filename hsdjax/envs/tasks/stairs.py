@@ -30,10 +30,11 @@ from hsdjax.envs.tasks.base import (
 )  # fmt: skip
 from hsdjax.envs.tasks.hurdles import parked
 
-# Pieces within reach of the robot: the one under the torso, two behind and two ahead (steps are
-# at least 0.5 m long, so that covers at least 1 m to either side of the current piece).
+# Pieces within reach of the robot: from the one under its rearmost point (`robot_extent`) on.
+# Steps are at least 0.5 m long, so 5 pieces cover at least 2 m from that point, the span of a
+# robot in a wide stride. Counted from the torso instead, 5 pieces left only 1 m either side of
+# its piece, and a leg stretched forward at the end of a short step reached a riser not placed.
 POOL = 5
-BEHIND = 3  # window starts 3 pieces before the first piece ahead of the torso
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,9 +101,9 @@ class Stairs(TaskEnv):
         on = (p >= 0) & (x < course.start[q] + course.length[q])
         return jnp.where(on, course.height[q], 0.0)
 
-    def arrange(self, model, course, x):
-        n_ahead = count_behind(course.start, x)
-        idx, valid = self.window(n_ahead, POOL, BEHIND, self.num_pieces)
+    def arrange(self, model, course, x, extent):
+        rearmost = count_behind(course.start, extent[0]) - 1  # -1: behind the first step
+        idx, valid = self.window(rearmost, POOL, 0, self.num_pieces)
         j = jnp.clip(idx, 0, self.num_pieces - 1)
         length, height = course.length[j], course.height[j]
         pos = jnp.stack([course.start[j] + length / 2, jnp.zeros_like(length), height / 2], -1)
