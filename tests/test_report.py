@@ -156,6 +156,13 @@ def test_at_samples_picks_nearest_evaluation(tmp_path):
     assert "at ~2.4k samples" in (out / "table.md").read_text()
     report(tmp_path, out, at_samples=2600, plot=False)
     assert summary_of(out)["walker"]["hurdles"]["sac"]["final_mean"] == pytest.approx(15.0)
+    # Far past the end of the run: the cell says where its value is from, and the note why.
+    report(tmp_path, out, at_samples=5e6, plot=False)
+    assert table_rows(out)["SAC"] == ["**15.0 ± 5.0 (2)** at 3k"]
+    text = (out / "table.md").read_text()
+    assert "more than 10% away" in text and "`--at-samples`" not in text
+    report(tmp_path, out, at_samples=3100, plot=False)  # within 10%: nothing to say
+    assert table_rows(out)["SAC"] == ["**15.0 ± 5.0 (2)**"]
 
 
 def test_table_bold_best_dash_missing_and_row_order(tmp_path):

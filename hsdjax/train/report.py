@@ -177,7 +177,11 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         else f"at ~{_fmt_samples(at_samples)} samples (the nearest evaluation)"
     )
     out = [f"Mean evaluation {metric}, {when}; mean ± std across seeds (n seeds).", ""]
-    any_uneven = False
+    any_uneven = any_far = False
+
+    def far(s: dict) -> bool:  # no evaluation near the asked samples (e.g. the run ended before)
+        return at_samples is not None and abs(s["samples"] - at_samples) > 0.1 * at_samples
+
     for robot, tasks in results.items():
         out += [
             f"## {robot}",
@@ -194,9 +198,10 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
             cells = [
                 "–"
                 if (s := by_m.get(m)) is None
-                else _cell(s, _rank(s) == best[t] < math.inf, uneven[t])
+                else _cell(s, _rank(s) == best[t] < math.inf, uneven[t] or far(s))
                 for t, by_m in tasks.items()
             ]
+            any_far = any_far or any(far(s) for by_m in tasks.values() if (s := by_m.get(m)))
             out.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
         for task, entries in sweep.get(robot, {}).items():
             out += [
@@ -212,10 +217,16 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         "std: population standard deviation (ddof=0) across seeds; n: number of seeds. "
         "SD*: the goal space with the best final mean in its sweep (bold there)."
     )
-    if any_uneven:
+    if any_uneven and at_samples is None:
         out.append(
             '\n"at N": the environment samples of that evaluation, given where a task\'s '
             "methods ended at different samples (compare them at one with `--at-samples`)."
+        )
+    elif any_uneven or any_far:
+        out.append(
+            '\n"at N": the environment samples of the evaluation nearest to '
+            f"~{_fmt_samples(at_samples)}, given where a task's methods differ there"
+            + (" or where it is more than 10% away (the run ended before)." if any_far else ".")
         )
     return "\n".join(out) + "\n"
 
