@@ -69,7 +69,7 @@ def _env_overrides(args) -> dict:
     env_overrides = {}
     for item in args.env or []:
         if "=" not in item:
-            raise SystemExit(f"--env expects NAME=VALUE, got {item!r}")
+            raise SystemExit(f"hsdjax {args.command}: --env expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
         env_overrides[name] = _parse_value(value)
     return env_overrides
@@ -111,8 +111,6 @@ def cmd_train(args, field_names: list[str]) -> int:
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
     env_overrides = _env_overrides(args)
-    if env_overrides:
-        overrides["env_overrides"] = tuple(sorted(env_overrides.items()))
     skill = None
     if args.method == "sac" and args.skills is not None:
         raise SystemExit("hsdjax train: --method sac trains without skills; drop --skills")
@@ -121,11 +119,18 @@ def cmd_train(args, field_names: list[str]) -> int:
             raise SystemExit(f"hsdjax train: --method {args.method} needs --skills DIR")
         skill = _skill_dir(args.skills)
     spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
-    config = downstream.make_config(
-        args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=args.seeds,
-        goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every,
-        time_budget_min=args.time_budget_min, **overrides,
-    )  # fmt: skip
+
+    def make(**extra):
+        return downstream.make_config(
+            args.method, robot=args.robot, task=args.task, preset=args.preset, seeds=args.seeds,
+            goal_spaces=spaces, skill=skill, checkpoint_every=args.checkpoint_every,
+            time_budget_min=args.time_budget_min, **overrides, **extra,
+        )  # fmt: skip
+
+    config = make()
+    if env_overrides:  # on top of the preset's own (smoke: short episodes), as pretrain does
+        merged = {**dict(config.run.env_overrides), **env_overrides}
+        config = make(env_overrides=tuple(sorted(merged.items())))
     runs, run = config.runs(), config.run
     print(
         f"{args.method} on {config.robot}/{config.task} ({run.preset}): {len(runs)} runs x "
@@ -383,6 +388,14 @@ def _add_render(p: argparse.ArgumentParser) -> dict:
     return {}
 
 
+class _Parser(argparse.ArgumentParser):
+    """A usage error in one line that names the bad value and the command's --help, instead of
+    the whole usage block (about 20 lines for `train`) above it."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 class _HelpWithDefaults(argparse.ArgumentDefaultsHelpFormatter):
     """Shows an option's default where it has one (not for None / off: "the preset's")."""
 
@@ -413,7 +426,7 @@ COMMANDS = {
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="command", required=True)

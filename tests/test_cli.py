@@ -3,6 +3,7 @@ anything compiles (the runs themselves are tested through `hsdjax.train.downstre
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -122,11 +123,69 @@ def test_values_parse_as_python_literals_and_booleans_in_any_case():
 
 def test_a_new_run_refuses_a_directory_that_holds_one(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("{}\n")
+    # Stopped before its first checkpoint: neither continued nor silently appended to.
     message = _exit_message(["train", "--method", "sac", "--out", str(tmp_path)])
-    assert "already holds a run (metrics.jsonl)" in message and "--resume" in message
+    assert "(metrics.jsonl)" in message and "before its first checkpoint" in message
+    assert f"delete {tmp_path}" in message
+    message = _exit_message(["train", "--method", "sac", "--resume", "--out", str(tmp_path)])
+    assert "--resume" in message and "before its first checkpoint" in message
+    (tmp_path / "checkpoints" / "12").mkdir(parents=True)
+    message = _exit_message(["train", "--method", "sac", "--out", str(tmp_path)])
+    assert "already holds a run (metrics.jsonl, checkpoints)" in message
+    assert "pass --resume" in message
     afile = tmp_path / "afile"
     afile.write_text("")
     assert "is a file" in _exit_message(["pretrain", "--out", str(afile)])
+
+
+def test_train_env_overrides_go_on_top_of_the_presets(tmp_path, monkeypatch):
+    """`--env` adds to the preset's environment settings (smoke: 20-step episodes), as in
+    `hsdjax pretrain`; it used to replace them, and smoke episodes became 1,000 steps."""
+    import types
+
+    from hsdjax.train import downstream
+
+    seen = []
+    fake = lambda config, **kwargs: seen.append(config) or types.SimpleNamespace(evaluations=[])  # noqa: E731
+    monkeypatch.setattr(downstream, "train", fake)
+    out = str(tmp_path / "run")
+    assert main(["train", "--method", "sac", "--out", out]) == 0
+    assert dict(seen[-1].run.env_overrides) == {"episode_length": 20}
+    assert main(["train", "--method", "sac", "--env", "num_obstacles=3", "--out", out]) == 0
+    assert dict(seen[-1].run.env_overrides) == {"episode_length": 20, "num_obstacles": 3}
+    assert main(["train", "--method", "sac", "--env", "episode_length=50", "--out", out]) == 0
+    assert dict(seen[-1].run.env_overrides) == {"episode_length": 50}
+    assert "hsdjax train: --env expects NAME=VALUE" in _exit_message(
+        ["train", "--method", "sac", "--env", "episode_length", "--out", out]
+    )
+
+
+def test_pipeline_refuses_stages_made_with_other_settings(tmp_path, monkeypatch):
+    """Started again with --seeds 2, a pipeline whose finished SAC stage had 1 seed must stop
+    and say so before anything runs (it used to report the 1-seed run as the 2-seed one)."""
+
+    def nothing_may_run(*args, **kwargs):
+        raise AssertionError("a stage ran")
+
+    monkeypatch.setattr(pipeline, "pretrain", nothing_may_run)
+    monkeypatch.setattr(pipeline.downstream, "train", nothing_may_run)
+    one_seed = pipeline.preset("tiny", tasks=("pole_balance",), methods=("sac",), seeds=1)
+    (tmp_path / "skills" / "skill").mkdir(parents=True)
+    (tmp_path / "skills" / "skill" / "skill.json").write_text("{}")
+    stage = tmp_path / "pole_balance-sac"
+    stage.mkdir()
+    saved = one_seed.train_config("pole_balance", "sac", None).to_json()
+    (stage / "config.json").write_text(json.dumps(saved, default=str))
+    (stage / "final_evaluation.json").write_text("{}")
+    two_seeds = dataclasses.replace(one_seed, seeds=2)
+    # (`runs`, derived from the seeds, differs too.)
+    with pytest.raises(ValueError, match=r"pole_balance-sac was made with other settings "
+                                         r"\(fields \['runs', 'seeds'\]\)"):  # fmt: skip
+        pipeline.run_pipeline(two_seeds, tmp_path, progress=False)
+    # Another time budget is no other setting for a finished stage: it is skipped.
+    monkeypatch.setattr(pipeline, "report", lambda runs, out: {"table": str(out / "t.md")})
+    later = dataclasses.replace(one_seed, train_time_budget_min=5.0)
+    assert pipeline.run_pipeline(later, tmp_path, progress=False)["table"].endswith("t.md")
 
 
 def test_pipeline_restarts_a_stage_stopped_before_its_first_checkpoint(tmp_path):
@@ -190,3 +249,12 @@ def test_hsdjax_traceback_shows_the_error_itself(tmp_path, monkeypatch):
     monkeypatch.setenv("HSDJAX_TRACEBACK", "1")
     with pytest.raises(ValueError, match="no such file or directory"):
         main(["report", missing, "--out", str(tmp_path / "r")])
+
+
+def test_a_usage_error_is_one_line_naming_the_value_and_the_choices(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--method", "sac", "--task", "ladder", "--out", "never"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'ladder'" in err and "'hurdles'" in err
+    assert err.startswith("hsdjax train: error:") and "hsdjax train --help" in err

@@ -182,13 +182,16 @@ def test_sd_star_runs_each_goal_space_alone(sd_star):
 
 def test_resume_matches_uninterrupted_run(sd_star, tmp_path):
     # A copy of the run as if killed after its step-3 checkpoint, resumed to the end (with the
-    # compiled programs of the first run: the same configuration).
+    # compiled programs of the first run: the same configuration but for the checkpoint
+    # interval, which --resume may change).
     result, out = sd_star
     killed = tmp_path / "killed"
     shutil.copytree(out, killed)
     shutil.rmtree(killed / "checkpoints" / "6")
     assert Checkpointer(killed / "checkpoints").latest_step() == 3
-    resumed = downstream.train(result.config, out_dir=killed, resume=True, progress=False,
+    sparser = dataclasses.replace(result.config, checkpoint_every=6)
+    assert sparser.checkpoint_every != result.config.checkpoint_every
+    resumed = downstream.train(sparser, out_dir=killed, resume=True, progress=False,
                                multirun=result.multirun)  # fmt: skip
     for a, b in zip(jax.tree.leaves(result.state.agent), jax.tree.leaves(resumed.state.agent),
                     strict=True):  # fmt: skip

@@ -60,8 +60,8 @@ def smoke(tmp_path_factory):
 @pytest.fixture(scope="module")
 def resumed(tmp_path_factory, smoke):
     """Run B: the smoke preset stopped after 3 iterations by a time budget of ~0 (the first
-    chunk exceeds it), then resumed up to 6 without one. Both reuse run A's compiled programs
-    (its trainer), as a resume in the same process would."""
+    chunk exceeds it), then resumed up to 6 without one, checkpointing every 6. Both reuse run
+    A's compiled programs (its trainer), as a resume in the same process would."""
     out = tmp_path_factory.mktemp("resumed")
     trainer = smoke[0].trainer
     first, _ = _run(preset("walker", "smoke", time_budget_min=1e-9), out, trainer=trainer)
@@ -70,7 +70,10 @@ def resumed(tmp_path_factory, smoke):
     ckpt = Checkpointer(out / "checkpoints")
     assert ckpt.latest_step() == 3
     ckpt.close()
-    second, printed = _run(preset("walker", "smoke"), out, resume=True, trainer=trainer)
+    # Resumed with another checkpoint interval (the one config change besides the run's
+    # length that --resume accepts): saves at 6 only.
+    second, printed = _run(preset("walker", "smoke", checkpoint_every=6), out, resume=True,
+                           trainer=trainer)  # fmt: skip
     return first, second, printed, out, first_final, first_skill
 
 

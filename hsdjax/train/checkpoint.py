@@ -340,14 +340,22 @@ def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
     out = Path(run_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a directory")
-    if resume:
-        if not has_checkpoint(out):
-            raise ValueError(f"--resume: no checkpoint found under {out}")
-        return
     # An empty checkpoints/ (a run stopped before its first save, by an older version) holds
     # nothing to resume, so it does not block a new run either.
     held = [name for name in RUN_FILES if (out / name).exists()
             and (name != "checkpoints" or has_checkpoint(out))]  # fmt: skip
+    stopped_early = (f"the run in {out} stopped before its first checkpoint, so there is nothing "
+                     f"to resume: delete {out} to start it again (--checkpoint-every N saves "
+                     "during a run)")  # fmt: skip
+    if resume:
+        if not has_checkpoint(out):
+            raise ValueError(f"--resume: {stopped_early}" if held
+                             else f"--resume: no checkpoint found under {out}")  # fmt: skip
+        return
+    if held and not has_checkpoint(out):
+        files = ", ".join(held)
+        raise ValueError(f"{out} already holds files of a run ({files}): {stopped_early}, or "
+                         "choose another --out")  # fmt: skip
     if held:
         raise ValueError(
             f"{out} already holds a run ({', '.join(held)}): pass --resume to continue it, or "

@@ -335,6 +335,9 @@ def evaluation_line(evaluation: dict, iteration: int, samples: int) -> dict:
     return line
 
 
+RESUME_MAY_CHANGE = ("run.iterations", "time_budget_min", "checkpoint_every")
+
+
 def train(
     config: DownstreamConfig,
     out_dir: str | Path | None = None,
@@ -367,9 +370,9 @@ def train(
     if resume:  # checked before anything compiles
         if ckpt.latest_step() is None:
             raise ValueError(f"--resume: no complete checkpoint under {out}")
-        # Only the run's length may change; the rest must match what the checkpoint was.
-        diff = config_changes(ckpt.saved_config(), config_json,
-                              may_change=("run.iterations", "time_budget_min"))  # fmt: skip
+        # Only the run's length and how often it checkpoints may change; the rest must match
+        # what the checkpoint was.
+        diff = config_changes(ckpt.saved_config(), config_json, may_change=RESUME_MAY_CHANGE)
         if diff:
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")

@@ -12,7 +12,10 @@ seeds, 10 minutes each) and "paper" (Table 3 skills, all five methods on all sev
 / appendix E settings, 3 seeds). A stage whose outputs exist is skipped (its skill.json /
 final_evaluation.json, unless that run was stopped by `train_time_budget_min`) and one with a
 checkpoint resumes, so a stopped pipeline continues where it was; one stopped before its first
-checkpoint starts over.
+checkpoint starts over. A stage to skip or continue must have been made with the settings asked
+for now (a finished one may differ only in its time budget and checkpoint interval, one to
+continue also in its length): otherwise the pipeline stops and names the fields, instead of
+reporting runs made with other settings.
 """
 
 from __future__ import annotations
@@ -24,8 +27,9 @@ from pathlib import Path
 
 from hsdjax import envs as envs_lib
 from hsdjax.train import downstream
-from hsdjax.train.checkpoint import has_checkpoint
+from hsdjax.train.checkpoint import config_changes, has_checkpoint
 from hsdjax.train.config_checks import check_choice
+from hsdjax.train.pretrain import RESUME_MAY_CHANGE as PRETRAIN_RESUME_MAY_CHANGE
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
 from hsdjax.train.pretrain import preset as pretrain_preset
 from hsdjax.train.report import report
@@ -140,6 +144,23 @@ def _finished(run_dir: Path) -> bool:
     return final.exists() and not json.loads(final.read_text()).get("stopped_by_time_budget")
 
 
+def _check_stage(run_dir: Path, config_json: dict, may_change: tuple[str, ...]) -> None:
+    """A stage the pipeline skips or continues was made with the settings asked for now."""
+    saved = run_dir / "config.json"
+    if not saved.exists():
+        return
+    diff = config_changes(json.loads(saved.read_text()), config_json, may_change)
+    if diff:
+        raise ValueError(
+            f"{run_dir} was made with other settings (fields {diff}): run the pipeline with the "
+            "arguments it was started with, or choose another --out"
+        )
+
+
+# Besides these, a downstream stage's skill path may differ (the same skill, moved with --out).
+FINISHED_MAY_CHANGE = ("time_budget_min", "checkpoint_every")
+
+
 def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = True) -> dict:
     """Runs every stage (skipping finished ones); returns the report's paths."""
     config.validate()
@@ -147,22 +168,32 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
     out.mkdir(parents=True, exist_ok=True)
     (out / "pipeline.json").write_text(json.dumps(dataclasses.asdict(config), indent=1))
     skills = out / "skills"
-    if not (skills / "skill" / "skill.json").exists():
-        print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
-        pretrain(config.pretrain_config(), out_dir=skills, resume=_resume(skills),
-                 progress=progress)  # fmt: skip
-    runs = []
+    pretrain_config = config.pretrain_config()
+    stages = [(skills, pretrain_config.to_json(), (skills / "skill" / "skill.json").exists(),
+               PRETRAIN_RESUME_MAY_CHANGE)]  # fmt: skip
+    train_configs = {}
     for task in config.tasks:
         for method in config.methods:
             run_dir = out / f"{task}-{method}"
-            runs.append(run_dir)
-            if _finished(run_dir):
-                continue
-            print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})",
-                  flush=True)  # fmt: skip
-            train_config = config.train_config(task, method, str(skills / "skill"))
-            downstream.train(train_config, out_dir=run_dir, resume=_resume(run_dir),
-                             progress=progress)  # fmt: skip
+            train_configs[run_dir] = c = config.train_config(task, method, str(skills / "skill"))
+            stages.append((run_dir, c.to_json(), _finished(run_dir),
+                           downstream.RESUME_MAY_CHANGE + ("skill",)))  # fmt: skip
+    for run_dir, config_json, finished, resume_may_change in stages:  # before anything runs
+        if finished:
+            _check_stage(run_dir, config_json, FINISHED_MAY_CHANGE + ("skill",))
+        elif has_checkpoint(run_dir):
+            _check_stage(run_dir, config_json, resume_may_change)
+    if not stages[0][2]:
+        print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
+        pretrain(pretrain_config, out_dir=skills, resume=_resume(skills), progress=progress)
+    for run_dir, train_config in train_configs.items():
+        if _finished(run_dir):
+            continue
+        task, method = train_config.run.task, train_config.method
+        print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})", flush=True)
+        downstream.train(train_config, out_dir=run_dir, resume=_resume(run_dir),
+                         progress=progress)  # fmt: skip
+    runs = list(train_configs)
     result = report(runs, out / "report")
     print(f"== report: {result['table']}", flush=True)
     return result

@@ -648,6 +648,9 @@ class PretrainResult:
     trainer: Pretrainer  # its compiled programs, for another run of the same configuration
 
 
+RESUME_MAY_CHANGE = ("iterations", "time_budget_min", "checkpoint_every")
+
+
 def pretrain(
     config: SkillPretrainConfig,
     out_dir: str | Path | None = None,
@@ -678,9 +681,8 @@ def pretrain(
     if resume:
         if ckpt.latest_step() is None:
             raise ValueError(f"--resume: no complete checkpoint under {out}")
-        # Only the run's length may change (extending a run).
-        diff = config_changes(ckpt.saved_config(), config.to_json(),
-                              may_change=("iterations", "time_budget_min"))  # fmt: skip
+        # Only the run's length and how often it checkpoints may change (extending a run).
+        diff = config_changes(ckpt.saved_config(), config.to_json(), may_change=RESUME_MAY_CHANGE)
         if diff:
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
