@@ -59,6 +59,8 @@ def test_pipeline_presets_and_errors():
     with pytest.raises(ValueError, match=r"unknown task\(s\) \['ladder'\]"):
         pipeline.preset("tiny", tasks=("ladder",))
     assert "unknown method(s) ['ppo']" in _exit_message(["pipeline", "--methods", "hsd3,ppo"])
+    message = _exit_message(["pipeline", "--train-time-budget-min", "-1"])
+    assert "train_time_budget_min=-1.0 (--train-time-budget-min) must be" in message
     gpu = pipeline.preset("gpu", train_time_budget_min=2.5)
     assert gpu.train_config("stairs", "sac", None).time_budget_min == 2.5
     assert pipeline.preset("gpu").train_config("hurdles", "hsd3", "s").time_budget_min == 10.0

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -60,6 +61,12 @@ class PipelineConfig:
         bad = [m for m in self.methods if m not in downstream.METHODS]
         if bad or not self.methods:
             raise ValueError(f"unknown method(s) {bad}; valid methods: {list(downstream.METHODS)}")
+        budget = self.train_time_budget_min
+        if isinstance(budget, bool) or not (
+            isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
+        ):  # named here: the runs' own check would name their field, time_budget_min
+            raise ValueError(f"train_time_budget_min={budget!r} (--train-time-budget-min) must "
+                             "be a finite number of minutes >= 0 (0: no limit)")  # fmt: skip
         self.pretrain_config()
         for task in self.tasks:
             for method in self.methods:
