@@ -340,19 +340,20 @@ def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
     out = Path(run_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a directory")
+    saved = has_checkpoint(out)
     # An empty checkpoints/ (a run stopped before its first save, by an older version) holds
     # nothing to resume, so it does not block a new run either.
     held = [name for name in RUN_FILES if (out / name).exists()
-            and (name != "checkpoints" or has_checkpoint(out))]  # fmt: skip
+            and (name != "checkpoints" or saved)]  # fmt: skip
     stopped_early = (f"the run in {out} stopped before its first checkpoint, so there is nothing "
                      f"to resume: delete {out} to start it again (--checkpoint-every N saves "
                      "during a run)")  # fmt: skip
     if resume:
-        if not has_checkpoint(out):
+        if not saved:
             raise ValueError(f"--resume: {stopped_early}" if held
                              else f"--resume: no checkpoint found under {out}")  # fmt: skip
         return
-    if held and not has_checkpoint(out):
+    if held and not saved:
         files = ", ".join(held)
         raise ValueError(f"{out} already holds files of a run ({files}): {stopped_early}, or "
                          "choose another --out")  # fmt: skip

@@ -24,13 +24,15 @@ def check_ints(config, names, minimum: int) -> None:
             raise ValueError(f"{name}={value!r} must be {what}")
 
 
-def check_time_budget(config) -> None:
-    """`config.time_budget_min` is a finite number of minutes >= 0 (0: no limit), not a bool."""
-    budget = config.time_budget_min
+def check_time_budget(config, name: str = "time_budget_min", option: str | None = None) -> None:
+    """`config.<name>` is a finite number of minutes >= 0 (0: no limit), not a bool; the
+    message names the field and, if given, the command-line option that sets it."""
+    budget = getattr(config, name)
     if isinstance(budget, bool) or not (
         isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
     ):
-        raise ValueError(f"time_budget_min={budget!r} must be a finite number >= 0 (0: no limit)")
+        named = f"{name}={budget!r}" + (f" ({option})" if option else "")
+        raise ValueError(f"{named} must be a finite number >= 0 (0: no limit)")
 
 
 def check_dtypes(config, names=("storage_dtype", "matmul_dtype")) -> None:

@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import shutil
 from pathlib import Path
 
 from hsdjax import envs as envs_lib
 from hsdjax.train import downstream
 from hsdjax.train.checkpoint import config_changes, has_checkpoint
-from hsdjax.train.config_checks import check_choice
+from hsdjax.train.config_checks import check_choice, check_time_budget
 from hsdjax.train.pretrain import RESUME_MAY_CHANGE as PRETRAIN_RESUME_MAY_CHANGE
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
 from hsdjax.train.pretrain import preset as pretrain_preset
@@ -61,12 +60,8 @@ class PipelineConfig:
         bad = [m for m in self.methods if m not in downstream.METHODS]
         if bad or not self.methods:
             raise ValueError(f"unknown method(s) {bad}; valid methods: {list(downstream.METHODS)}")
-        budget = self.train_time_budget_min
-        if isinstance(budget, bool) or not (
-            isinstance(budget, int | float) and math.isfinite(budget) and budget >= 0
-        ):  # named here: the runs' own check would name their field, time_budget_min
-            raise ValueError(f"train_time_budget_min={budget!r} (--train-time-budget-min) must "
-                             "be a finite number of minutes >= 0 (0: no limit)")  # fmt: skip
+        # Named here: the runs' own check would name their field, time_budget_min.
+        check_time_budget(self, "train_time_budget_min", "--train-time-budget-min")
         self.pretrain_config()
         for task in self.tasks:
             for method in self.methods:
@@ -151,11 +146,13 @@ def _finished(run_dir: Path) -> bool:
     return final.exists() and not json.loads(final.read_text()).get("stopped_by_time_budget")
 
 
-def _check_stage(run_dir: Path, config_json: dict, may_change: tuple[str, ...]) -> None:
-    """A stage the pipeline skips or continues was made with the settings asked for now."""
+def _check_stage(run_dir: Path, config_json: dict, finished: bool, resume_may_change) -> None:
+    """A stage the pipeline skips (`finished`) or continues (from a checkpoint) was made with
+    the settings asked for now; one that starts over is not compared."""
     saved = run_dir / "config.json"
-    if not saved.exists():
+    if not saved.exists() or not (finished or has_checkpoint(run_dir)):
         return
+    may_change = FINISHED_MAY_CHANGE if finished else resume_may_change + SAME_SKILL
     diff = config_changes(json.loads(saved.read_text()), config_json, may_change)
     if diff:
         raise ValueError(
@@ -164,8 +161,10 @@ def _check_stage(run_dir: Path, config_json: dict, may_change: tuple[str, ...]) 
         )
 
 
-# Besides these, a downstream stage's skill path may differ (the same skill, moved with --out).
-FINISHED_MAY_CHANGE = ("time_budget_min", "checkpoint_every")
+# A downstream stage's skill path may differ: the same skill, moved with --out (pre-training
+# has no such field).
+SAME_SKILL = ("skill",)
+FINISHED_MAY_CHANGE = ("time_budget_min", "checkpoint_every") + SAME_SKILL
 
 
 def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = True) -> dict:
@@ -176,25 +175,23 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
     (out / "pipeline.json").write_text(json.dumps(dataclasses.asdict(config), indent=1))
     skills = out / "skills"
     pretrain_config = config.pretrain_config()
-    stages = [(skills, pretrain_config.to_json(), (skills / "skill" / "skill.json").exists(),
-               PRETRAIN_RESUME_MAY_CHANGE)]  # fmt: skip
-    train_configs = {}
-    for task in config.tasks:
-        for method in config.methods:
-            run_dir = out / f"{task}-{method}"
-            train_configs[run_dir] = c = config.train_config(task, method, str(skills / "skill"))
-            stages.append((run_dir, c.to_json(), _finished(run_dir),
-                           downstream.RESUME_MAY_CHANGE + ("skill",)))  # fmt: skip
-    for run_dir, config_json, finished, resume_may_change in stages:  # before anything runs
-        if finished:
-            _check_stage(run_dir, config_json, FINISHED_MAY_CHANGE + ("skill",))
-        elif has_checkpoint(run_dir):
-            _check_stage(run_dir, config_json, resume_may_change)
-    if not stages[0][2]:
+    skills_done = (skills / "skill" / "skill.json").exists()
+    train_configs = {
+        out / f"{task}-{method}": config.train_config(task, method, str(skills / "skill"))
+        for task in config.tasks
+        for method in config.methods
+    }
+    finished = {run_dir: _finished(run_dir) for run_dir in train_configs}
+    # Every stage is compared before anything runs.
+    _check_stage(skills, pretrain_config.to_json(), skills_done, PRETRAIN_RESUME_MAY_CHANGE)
+    for run_dir, train_config in train_configs.items():
+        _check_stage(run_dir, train_config.to_json(), finished[run_dir],
+                     downstream.RESUME_MAY_CHANGE)  # fmt: skip
+    if not skills_done:
         print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
         pretrain(pretrain_config, out_dir=skills, resume=_resume(skills), progress=progress)
     for run_dir, train_config in train_configs.items():
-        if _finished(run_dir):
+        if finished[run_dir]:
             continue
         task, method = train_config.run.task, train_config.method
         print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})", flush=True)

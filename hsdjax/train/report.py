@@ -195,13 +195,12 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         uneven = {t: len({s["samples"] for s in by_m.values()}) > 1 for t, by_m in tasks.items()}
         any_uneven = any_uneven or any(uneven.values())
         for m in (m for m in METHODS if any(m in by_m for by_m in tasks.values())):
+            row = {t: by_m.get(m) for t, by_m in tasks.items()}
+            any_far = any_far or any(far(s) for s in row.values() if s is not None)
             cells = [
-                "–"
-                if (s := by_m.get(m)) is None
-                else _cell(s, _rank(s) == best[t] < math.inf, uneven[t] or far(s))
-                for t, by_m in tasks.items()
+                "–" if s is None else _cell(s, _rank(s) == best[t] < math.inf, uneven[t] or far(s))
+                for t, s in row.items()
             ]
-            any_far = any_far or any(far(s) for by_m in tasks.values() if (s := by_m.get(m)))
             out.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
         for task, entries in sweep.get(robot, {}).items():
             out += [
