@@ -225,12 +225,19 @@ def _preset(name: str, robot: str, task: str) -> HSD3TrainConfig:
             chunk_iterations=20, eval_every=400,
         )  # fmt: skip
     if name == "parallel":
-        # GPU: 64 environments one step each per iteration and 64 updates (the same
-        # updates-per-sample ratio as `paper`), about the same number of samples.
+        # GPU: 64 environments per iteration with Table 5's updates-per-sample ratio (Walker 1,
+        # Humanoid 0.1), batch size and replay, about the paper preset's samples (as flat SAC's
+        # `parallel`); the published learning rates (the defaults).
+        if walker:
+            return HSD3TrainConfig(
+                **base, num_envs=64, steps_per_iter=1, updates_per_iter=64, batch_size=256,
+                iterations=78_125, warmup_samples=10_000, buffer_size=1_000_000,
+                chunk_iterations=250, eval_every=1500,
+            )  # fmt: skip
         return HSD3TrainConfig(
-            **base, num_envs=64, steps_per_iter=1, updates_per_iter=64, batch_size=256,
-            iterations=78_125, warmup_samples=10_000, buffer_size=1_000_000,
-            chunk_iterations=250, eval_every=1500,
+            **base, num_envs=64, steps_per_iter=8, updates_per_iter=50, batch_size=512,
+            iterations=97_656, warmup_samples=10_000, buffer_size=2_000_000,
+            chunk_iterations=25, eval_every=400,
         )  # fmt: skip
     if name == "smoke":
         # Tiny, for CPUs and tests: every stage runs, nothing is learned.
@@ -550,13 +557,8 @@ class HSD3Trainer(SingleRunTrainer):
         }
         ep_ret = jnp.where(done, 0.0, ep_ret)
         if cfg.refresh_period:
-            nxt = jax.lax.cond(
-                t % cfg.refresh_period == cfg.refresh_period - 1,
-                lambda s: envs_lib.refresh_initial_states(
-                    self.env, s, k_ref, max(1, cfg.num_envs // 4)
-                ),
-                lambda s: s,
-                nxt,
+            nxt = envs_lib.maybe_refresh_initial_states(
+                self.env, nxt, k_ref, t, cfg.refresh_period, envs_lib.refresh_count(cfg.num_envs)
             )
         params = (policy_params, skill_params)
         return (nxt, option, buf, rb, ep_ret, bandit, key, params, warm), stats
