@@ -7,8 +7,9 @@ For each robot and batch size, three rollouts of random actions in [-1, 1] run i
 `lax.scan` of `--steps` control steps, from the same initial states:
 - raw: `substeps` x `mjx.step` per control step, nothing else (the physics floor);
 - env: `PretrainEnv.step` (physics, contact forces, features, goals, rewards, auto-reset);
-- env+refresh: env plus `refresh_initial_states` simulating fresh resets for N/8 environments
-  every 8 steps (`--refresh-period`), which is how the training loop uses it.
+- env+refresh: env plus the training loops' cached-reset refresh
+  (`maybe_refresh_initial_states`: fresh resets for N/4 environments every 8 steps,
+  `--refresh-period`, and whenever N/4 caches are used; before 2026-12-18, N/8 every 8 steps).
 Compile time is reported separately; run time is the median of `--repeats` calls.
 """
 
@@ -55,11 +56,8 @@ def make_rollouts(env, n: int, steps: int, refresh_count: int, refresh_period: i
                 key, k_act, k_reset = jax.random.split(key, 3)
                 states = jax.vmap(env.step)(states, actions(k_act))
                 if refresh:
-                    states = jax.lax.cond(
-                        t % refresh_period == refresh_period - 1,
-                        lambda s: envs.refresh_initial_states(env, s, k_reset, refresh_count),
-                        lambda s: s,
-                        states,
+                    states = envs.maybe_refresh_initial_states(
+                        env, states, k_reset, t, refresh_period, refresh_count
                     )
                 return (states, key), states.reset.sum()
 
@@ -73,7 +71,7 @@ def make_rollouts(env, n: int, steps: int, refresh_count: int, refresh_period: i
 
 def bench(robot: str, n: int, steps: int, repeats: int, refresh_period: int) -> dict:
     env = envs.make(robot, "pretrain")
-    refresh_count = max(1, n // refresh_period)
+    refresh_count = envs.refresh_count(n)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
     key = jax.random.PRNGKey(1)
     raw, env_run, env_refresh = make_rollouts(env, n, steps, refresh_count, refresh_period)

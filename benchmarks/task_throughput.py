@@ -5,7 +5,8 @@
     python benchmarks/task_throughput.py --envs 4096 --jobs 8     # compile 8 programs at once
 
 For each robot and batch size, `--steps` control steps of random actions in [-1, 1] run inside
-one `lax.scan`, as the training loops run them (with the cached-reset refresh every 8 steps), for
+one `lax.scan`, as the training loops run them (with their cached-reset refresh; before
+2026-12-18 a fixed N/8 every 8 steps), for
 the floor-only pre-training environment ("pretrain", the reference) and for each task, in the
 same run on the same card. The target of the tasks issue is every task at >= 70% of the
 floor-only throughput at 4,096 environments. Compile time is reported separately.
@@ -66,7 +67,7 @@ def without_cap(env):
 
 def rollout(env, n: int, steps: int, refresh_period: int = 8):
     nu = env.spec.action_size
-    refresh_count = max(1, n // refresh_period)
+    refresh_count = envs.refresh_count(n)
 
     @jax.jit
     def run(states, key):
@@ -75,11 +76,8 @@ def rollout(env, n: int, steps: int, refresh_period: int = 8):
             key, k_act, k_reset = jax.random.split(key, 3)
             actions = jax.random.uniform(k_act, (n, nu), minval=-1.0, maxval=1.0)
             states = jax.vmap(env.step)(states, actions)
-            states = jax.lax.cond(
-                t % refresh_period == refresh_period - 1,
-                lambda s: envs.refresh_initial_states(env, s, k_reset, refresh_count),
-                lambda s: s,
-                states,
+            states = envs.maybe_refresh_initial_states(
+                env, states, k_reset, t, refresh_period, refresh_count
             )
             return (states, key), (states.reset.sum(), states.reward.sum())
 

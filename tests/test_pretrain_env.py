@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import hsdjax.envs as envs
-from hsdjax.envs.core import refresh_initial_states
+from hsdjax.envs.core import maybe_refresh_initial_states, refresh_initial_states
 
 B = 8
 ROBOTS = pytest.mark.parametrize("name", ["walker", "humanoid"])
@@ -665,25 +665,70 @@ def test_refresh_initial_states_replaces_consumed_caches_only():
         assert_all_finite(row(new.init_data, i))
         assert not new.init_used[i]
 
+    # `count` = 2 of the three consumed caches are refreshed; the count limit leaves the third's
+    # as it was, and the unused caches too.
+    refreshed = [i for i in resetting if not new.init_used[i]]
+    (owed,) = set(resetting) - set(refreshed)
+    assert len(refreshed) == 2
     for i in range(B):
-        if i in (1, 4):  # the first `count` consumed caches are refreshed
+        if i in refreshed:
             check_fresh(new, out, i)
-        else:  # the count limit leaves row 6's cache as it was, and unused caches too
+        else:
             tree_allclose(row(new.init_data, i), row(out.init_data, i))
-            assert bool(new.init_used[i]) == (i == 6)
-    assert not np.allclose(np_(new.init_data.qpos[1]), np_(new.init_data.qpos[4]))
+            assert bool(new.init_used[i]) == (i == owed)
+    a, b = refreshed
+    assert not np.allclose(np_(new.init_data.qpos[a]), np_(new.init_data.qpos[b]))
     # Everything but the caches is untouched.
     tree_allclose(new.replace(init_data=out.init_data, init_used=out.init_used), out)
-    # Row 6 is still owed a fresh state; a later refresh gives it one although it did not reset
-    # at that step.
+    # The third is still owed a fresh state; a later refresh gives it one although it did not
+    # reset at that step.
     later = step(new, zeros("walker"))
     np.testing.assert_array_equal(np_(later.reset), 0)
     later_new = refresh(later, jax.random.key(15))
-    check_fresh(later_new, later, 6)
+    check_fresh(later_new, later, owed)
     for i in range(B):
-        if i != 6:
+        if i != owed:
             tree_allclose(row(later_new.init_data, i), row(later.init_data, i))
     np.testing.assert_array_equal(later_new.init_used, False)
     # The next reset of a refreshed environment starts from its new cache.
     again = step(edit(new, qpos=fallen_qpos("walker", new)), zeros("walker"))
-    tree_allclose(row(again.data, 4), row(new.init_data, 4))
+    tree_allclose(row(again.data, refreshed[0]), row(new.init_data, refreshed[0]))
+
+
+def test_refresh_picks_consumed_caches_at_random_so_none_waits_forever():
+    # A backlog larger than `count` at every call (all B caches used, 2 refreshed per call): a
+    # fixed order refreshed rows 0 and 1 every time and never the others.
+    env = compiled("walker")[0]
+    s = base_states("walker")
+    s = s.replace(init_used=jnp.ones_like(s.init_used))
+    refresh = jax.jit(lambda st, key: refresh_initial_states(env, st, key, 2))
+    picked = np.zeros(B, int)
+    for k in range(24):
+        new = refresh(s, jax.random.key(100 + k))
+        fresh = ~np.asarray(new.init_used)
+        assert fresh.sum() == 2
+        picked += fresh
+    # 48 picks of 8 rows at random: each row at least once (a given row is missed by 24 calls
+    # with probability (6/8)^24 = 0.1%; the keys are fixed). The old order missed six rows.
+    assert picked.min() >= 1, picked
+
+
+def test_refresh_schedule_follows_the_rate_of_resets():
+    # maybe_refresh_initial_states: every `period` steps, and as soon as `count` caches are used.
+    env = compiled("walker")[0]
+    s = base_states("walker")
+    refresh = jax.jit(
+        lambda st, t: maybe_refresh_initial_states(env, st, jax.random.key(3), t, 8, 3)
+    )
+    used = np.zeros(B, bool)
+    used[[1, 4]] = True
+    s2 = s.replace(init_used=jnp.asarray(used))
+    # 2 used (< count 3), not the period's last step: nothing is refreshed
+    tree_allclose(refresh(s2, jnp.int32(5)), s2)
+    # the period's last step refreshes what is used, however few
+    np.testing.assert_array_equal(np.asarray(refresh(s2, jnp.int32(7)).init_used), False)
+    np.testing.assert_array_equal(np.asarray(refresh(s2, jnp.int32(15)).init_used), False)
+    # 3 used (= count): refreshed at once, at any step
+    used[6] = True
+    s3 = s.replace(init_used=jnp.asarray(used))
+    np.testing.assert_array_equal(np.asarray(refresh(s3, jnp.int32(5)).init_used), False)

@@ -600,6 +600,8 @@ def test_cached_resets_are_refreshed_with_fewer_steps_per_iteration_than_refresh
     for _ in range(3):
         ts, _ = collect(ts)
         starts.append(np.asarray(ts.envs.data.qpos))
-    # Steps 0 and 1 reset from the cache drawn at init; the refresh after step 1 replaces it.
-    np.testing.assert_array_equal(starts[0], starts[1])
-    assert not np.allclose(starts[2], starts[0])
+    # Both environments reset at every step, so a refresh (of count 1) is due after every step
+    # (the schedule's second trigger: `count` caches used): each step starts one of them anew.
+    for before, after in zip(starts, starts[1:]):
+        fresh_rows = [not np.allclose(a, b) for a, b in zip(after, before)]
+        assert sum(fresh_rows) >= 1, fresh_rows

@@ -12,7 +12,15 @@ import dataclasses
 import math
 import numbers
 
-from hsdjax.envs.core import EnvSpec, Observation, RobotEnv, State, refresh_initial_states
+from hsdjax.envs.core import (
+    EnvSpec,
+    Observation,
+    RobotEnv,
+    State,
+    maybe_refresh_initial_states,
+    refresh_count,
+    refresh_initial_states,
+)
 from hsdjax.envs.pretrain import PretrainConfig, PretrainEnv
 from hsdjax.goal_spaces import subset_names
 from hsdjax.robots import ROBOTS as _ROBOTS
@@ -116,5 +124,6 @@ def task_classes(task: str):
 __all__ = [
     "ROBOTS", "TASKS", "BENCHMARK_TASKS", "make", "make_config", "task_classes",
     "EnvSpec", "Observation", "RobotEnv", "State",
-    "PretrainConfig", "PretrainEnv", "refresh_initial_states",
+    "PretrainConfig", "PretrainEnv", "maybe_refresh_initial_states", "refresh_count",
+    "refresh_initial_states",
 ]  # fmt: skip

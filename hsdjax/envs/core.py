@@ -14,8 +14,8 @@ being reached or by its horizon is done but not terminal: bootstrap from `next_o
 Resets are cheap: each environment carries a ready initial state (`init_data`, drawn with fresh
 noise and already advanced by the reset's zero-control step), and `step` swaps it in with a
 select instead of simulating a reset for every environment at every step. A batch of environments
-then replaces the initial states it consumed with `refresh_initial_states`, which simulates
-resets only for (up to) `count` environments that just reset; see its docstring.
+then replaces the initial states it consumed with `maybe_refresh_initial_states`, which
+simulates resets only for (up to) `count` environments that did reset; see its docstring.
 """
 
 from __future__ import annotations
@@ -137,16 +137,44 @@ def refresh_initial_states(env: RobotEnv, states: State, key: jax.Array, count: 
     `states` is batched (leading axis N). An environment whose reset consumed its cached
     `init_data` (`init_used`) would otherwise start its next episode from the same state again.
     This simulates `count` fresh resets (appendix A's noise plus the zero-control step) and writes
-    them into the first `count` such environments, at the cost of one vectorized physics step of
-    `count` environments. Call it every k steps with `count` above the number of resets expected
-    in k steps (on a GPU a call costs about the latency of one step, whatever `count`, so a period
-    k of 8 or more keeps it cheap). `count = N` after every step makes every reset fresh.
+    them into `count` such environments picked at random, at the cost of one vectorized physics
+    step of `count` environments. The random pick spreads a backlog over the batch: a fixed order
+    (the lowest indices first) left the last environments of a batch that fell often starting
+    every episode from the same state. `count = N` after every step makes every reset fresh;
+    `maybe_refresh_initial_states` is the schedule the trainers use.
     """
     n = states.reset.shape[0]
     count = min(count, n)
-    (idx,) = jnp.nonzero(states.init_used, size=count, fill_value=n)  # n: out of range, dropped
-    fresh = jax.vmap(env.initial_data)(jax.random.split(key, count))
+    k_order, k_fresh = jax.random.split(key)
+    order = jax.random.permutation(k_order, n)
+    (picked,) = jnp.nonzero(states.init_used[order], size=count, fill_value=n)
+    idx = jnp.where(picked < n, order[jnp.minimum(picked, n - 1)], n)  # n: out of range, dropped
+    fresh = jax.vmap(env.initial_data)(jax.random.split(k_fresh, count))
     init = jax.tree.map(lambda a, f: a.at[idx].set(f, mode="drop"), states.init_data, fresh)
     return states.replace(
         init_data=init, init_used=states.init_used.at[idx].set(False, mode="drop")
+    )
+
+
+def refresh_count(num_envs: int) -> int:
+    """Fresh initial states drawn per refresh: a quarter of the batch (at least one)."""
+    return max(1, num_envs // 4)
+
+
+def maybe_refresh_initial_states(
+    env: RobotEnv, states: State, key: jax.Array, t: jax.Array, period: int, count: int
+) -> State:
+    """Refreshes `count` consumed caches at every `period`-th step `t`, and as soon as `count`
+    caches are consumed (whatever the step), so that the supply of fresh states follows the rate
+    of resets: a fixed schedule of `count` per `period` steps fell behind whenever episodes were
+    shorter than `period * N / count` steps (random actions early on), and resets then reused
+    states. An environment still starts from a used state if it resets twice before the next
+    refresh, i.e. within `period` steps and before `count` others reset. One refresh costs a
+    physics step of `count` environments (on a GPU about one step's latency), taken only when
+    due: the predicate is one for the whole batch (under a vmap over runs it is per run, and
+    `lax.cond` becomes a select that computes the refresh at every step).
+    """
+    due = (t % period == period - 1) | (jnp.sum(states.init_used) >= count)
+    return jax.lax.cond(
+        due, lambda s: refresh_initial_states(env, s, key, count), lambda s: s, states
     )

@@ -378,13 +378,8 @@ class FlatSACTrainer(SingleRunTrainer):
         }
         ep_ret = jnp.where(done, 0.0, ep_ret)
         if cfg.refresh_period:
-            nxt = jax.lax.cond(
-                t % cfg.refresh_period == cfg.refresh_period - 1,
-                lambda s: envs_lib.refresh_initial_states(
-                    self.env, s, k_ref, max(1, cfg.num_envs // 4)
-                ),
-                lambda s: s,
-                nxt,
+            nxt = envs_lib.maybe_refresh_initial_states(
+                self.env, nxt, k_ref, t, cfg.refresh_period, envs_lib.refresh_count(cfg.num_envs)
             )
         return (nxt, rb, ep_ret, key, actor_params, warm), stats
 

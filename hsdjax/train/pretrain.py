@@ -380,11 +380,8 @@ class Pretrainer:
                 "goal_done": nxt.done * (1.0 - nxt.info["cut_short"]),
                 "goal_features": states.obs.goal_features,
             }
-            nxt = jax.lax.cond(
-                t % cfg.refresh_period == cfg.refresh_period - 1,
-                lambda s: envs_lib.refresh_initial_states(env, s, k_ref, self.refresh_count),
-                lambda s: s,
-                nxt,
+            nxt = envs_lib.maybe_refresh_initial_states(
+                env, nxt, k_ref, t, cfg.refresh_period, envs_lib.refresh_count(self.local_envs)
             )
             episode = {
                 "reward": nxt.reward,
@@ -418,12 +415,6 @@ class Pretrainer:
             samples=ts.samples + cfg.samples_per_iter,
         )
         return ts, stats
-
-    @property
-    def refresh_count(self) -> int:
-        # Resets expected per refresh period: falls are frequent early on; reserve room for a
-        # quarter of the environments to reset within a period.
-        return max(1, self.local_envs // 4)
 
     def reach_update(self, reach: ReachState, actor_params, batch: dict, key: Array):
         """TD update of R: target = reached + (1 - goal_done) R_target(s', pi(s')), in [0, 1]."""
