@@ -134,6 +134,30 @@ def test_losses_nan_free(smoke):
         assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
 
 
+def test_reachability_target_samples_the_next_action(smoke):
+    # R's TD target bootstraps from R_target(s', a') with a' ~ pi(s') (the published sacmt), so
+    # the update depends on the key; the mean action would make every key give the same update.
+    result, _, _ = smoke
+    trainer = make_pretrain(result.config, devices=jax.devices()[:1])
+    ts = result.state
+    size = ts.replay.data["obs"].shape[-1]
+    rng = np.random.default_rng(0)
+    batch = {
+        "obs": jnp.asarray(rng.normal(size=(32, size)), jnp.float32),
+        "next_obs": jnp.asarray(rng.normal(size=(32, size)), jnp.float32),
+        "action": jnp.asarray(rng.uniform(-1, 1, (32, trainer.env.spec.action_size)), jnp.float32),
+        "reached": jnp.zeros(32),
+        "goal_done": jnp.zeros(32),
+    }
+    # the update averages gradients over the data-parallel axis: give it one of size 1
+    update = jax.jit(jax.vmap(trainer.reach_update, in_axes=None, axis_size=1, axis_name="data"))
+    losses = [
+        float(update(ts.reach, ts.sac.actor_params, batch, jax.random.key(k))[1][0])
+        for k in (0, 1, 0)
+    ]
+    assert losses[0] == losses[2] and losses[0] != losses[1], losses
+
+
 def test_exported_skill(smoke):
     result, _, out = smoke
     skill = load_skill(out / "skill")

@@ -417,9 +417,9 @@ class Pretrainer:
         return ts, stats
 
     def reach_update(self, reach: ReachState, actor_params, batch: dict, key: Array):
-        """TD update of R: target = reached + (1 - goal_done) R_target(s', pi(s')), in [0, 1]."""
-        mean, _ = self.sac.actor.apply(actor_params, batch["next_obs"])
-        next_action = jnp.tanh(mean)
+        """TD update of R: target = reached + (1 - goal_done) R_target(s', a'), in [0, 1], with
+        a' ~ pi(s') drawn with `key` (as the published sacmt; not the mean action)."""
+        next_action = self.sac.act(actor_params, batch["next_obs"], key)
         next_r = self.reach_net.apply(reach.target_params, batch["next_obs"], next_action)
         target = batch["reached"] + (1.0 - batch["goal_done"]) * next_r
         target = jax.lax.stop_gradient(jnp.clip(target, 0.0, 1.0))
