@@ -626,6 +626,6 @@ def test_cached_resets_are_refreshed_with_fewer_steps_per_iteration_than_refresh
         starts.append(np.asarray(ts.envs.data.qpos))
     # Both environments reset at every step, so a refresh (of count 1) is due after every step
     # (the schedule's second trigger: `count` caches used): each step starts one of them anew.
-    for before, after in zip(starts, starts[1:]):
-        fresh_rows = [not np.allclose(a, b) for a, b in zip(after, before)]
+    for before, after in zip(starts, starts[1:], strict=False):
+        fresh_rows = [not np.allclose(a, b) for a, b in zip(after, before, strict=True)]
         assert sum(fresh_rows) >= 1, fresh_rows

@@ -157,8 +157,14 @@ def refresh_initial_states(env: RobotEnv, states: State, key: jax.Array, count: 
 
 
 def refresh_count(num_envs: int) -> int:
-    """Fresh initial states drawn per refresh: a quarter of the batch (at least one)."""
-    return max(1, num_envs // 4)
+    """Fresh initial states drawn per refresh: half the batch (at least one).
+
+    Half, not less: random actions reset about 6% of the environments a step, so half a batch
+    covers the 8 steps of the default period, and the refresh's second trigger (`count` caches
+    used) then seldom comes before the period ends. On a GPU, where a refresh of a few hundred
+    environments costs most of a whole batch's step (latency), few large refreshes are cheaper
+    than many small ones; on a CPU the cost follows the number of fresh states drawn."""
+    return max(1, num_envs // 2)
 
 
 def maybe_refresh_initial_states(
