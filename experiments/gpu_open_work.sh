@@ -20,8 +20,8 @@
 #      ~3 min per row (bench/).
 #   3. Issue 5: high-level samples/s with 1, 3 and 9 vmapped seeds at Table 5's one update per
 #      sample, and 9 seeds at a quarter of that (bench/).
-#   4. Issue 4: 4,096 environments again (RETIME_ENVS; the target's size: the corridor walls
-#      changed after its last timing).
+#   4. Issue 4: 4,096 environments again (RETIME_ENVS; the target's size: the corridor walls,
+#      the Stairs/Gaps pools and the cached-reset refresh changed after its last timing).
 # PARTS picks and orders them (default "study rows highlevel retime"): a call with too little
 # device time left for the 8-minute study can run PARTS="rows" alone.
 # ROBOTS, ENVS, HL_ARGS and TASK_ARGS shrink it for a check on a CPU, e.g. STUDY_MIN=1
