@@ -242,6 +242,29 @@ def test_non_finite_parameters_are_not_checkpointed(sd_star, tmp_path, monkeypat
     assert Checkpointer(tmp_path / "nan" / "checkpoints").latest_step() is None
 
 
+def test_one_diverged_run_stops_the_job_at_once_naming_it(sd_star, tmp_path, monkeypatch):
+    # Run 1 alone diverges in the first chunk; no checkpoint is due (checkpoint_every 0), so
+    # before this check the job trained on, evaluated run 1's NaN actions as falls, and only
+    # refused the final checkpoint.
+    result, _ = sd_star
+    chunk_call = downstream.MultiRun.chunk_call
+
+    def poisoned(self, state, length):
+        state, stats = chunk_call(self, state, length)
+        bad = jax.tree.map(lambda x: x.at[1].set(jnp.nan), state.agent.critic_params)
+        return state.replace(agent=state.agent.replace(critic_params=bad)), stats
+
+    monkeypatch.setattr(downstream.MultiRun, "chunk_call", poisoned)
+    config = dataclasses.replace(result.config, checkpoint_every=0)
+    out = tmp_path / "one"
+    message = r"iteration 3 in run 1 \(seed 0, goal space height\+pitch\) of 2 runs"
+    with pytest.raises(FloatingPointError, match=message):
+        downstream.train(config, out_dir=out, progress=False, multirun=result.multirun)
+    assert not (out / "evaluations.jsonl").exists() or not (out / "evaluations.jsonl").read_text()
+    last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert last["iteration"] == 3 and last["nonfinite_runs"] == "1"
+
+
 def test_hsd_bandit_run_and_report(skill_dir, sd_star, tmp_path):
     out = tmp_path / "bandit"
     config = downstream.make_config("hsd_bandit", preset="smoke", skill=skill_dir, seeds=2)

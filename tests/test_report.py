@@ -95,8 +95,12 @@ def test_pooling_two_directories_on_common_samples(tmp_path):
     )
     write_run(tmp_path / "r2", "sd", seeds(2), [(1000, [5.0]), (2000, [9.0]), (2500, [-100.0])])
     out = tmp_path / "out"
-    res = report([tmp_path / "r1", tmp_path / "r2"], out, plot=False)
+    # r1 ran on to 3000 samples: the pooled cell is at 2000, and says so
+    with pytest.warns(UserWarning, match="pooled at 2000 samples"):
+        res = report([tmp_path / "r1", tmp_path / "r2"], out, plot=False)
     assert res["groups"] == 1
+    assert table_rows(out)["SD"] == ["**5.00 ± 2.94 (3)** at 2k"]
+    assert "directories that ended at different samples" in (out / "table.md").read_text()
     s = summary_of(out)["walker"]["hurdles"]["sd"]
     assert s["curve"]["samples"] == [1000, 2000] and s["samples"] == 2000
     assert sorted(s["seeds"]) == [0, 1, 2] and s["n"] == 3
@@ -106,6 +110,13 @@ def test_pooling_two_directories_on_common_samples(tmp_path):
     write_run(tmp_path / "r3", "sd", seeds(3), [(1500, [1.0])])
     with pytest.raises(ValueError, match="share no evaluation"):
         report(tmp_path, tmp_path / "out2", plot=False)
+
+
+def test_directories_ending_together_pool_without_a_mark(tmp_path):
+    write_run(tmp_path / "r1", "sd", seeds(0), [(1000, [1.0]), (2000, [3.0])])
+    write_run(tmp_path / "r2", "sd", seeds(1), [(1000, [5.0]), (2000, [7.0])])
+    report(tmp_path, tmp_path / "out", plot=False)
+    assert table_rows(tmp_path / "out")["SD"] == ["**5.00 ± 2.00 (2)**"]
 
 
 def sd_star_sweep(d):
@@ -216,11 +227,17 @@ def test_errors(tmp_path):
     with pytest.raises(ValueError, match=r"mismatch.evaluations\.jsonl:1.*'score'.*2 runs"):
         report(bad, tmp_path / "out", plot=False)
 
-    broken = write_run(tmp_path / "broken", "hsd3", seeds(0), [(1000, [1.0])])
-    with open(broken / "evaluations.jsonl", "a") as f:
-        f.write('{"iteration": 1, "samples": 20\n')
+    # A half-written line inside the file is an error; as the last line (a run killed while
+    # writing it) it is skipped with a warning.
+    broken = write_run(tmp_path / "broken", "hsd3", seeds(0), [(1000, [1.0]), (2000, [2.0])])
+    lines = (broken / "evaluations.jsonl").read_text().splitlines()
+    (broken / "evaluations.jsonl").write_text(f'{lines[0]}\n{{"iteration": 1, "samp\n{lines[1]}\n')
     with pytest.raises(ValueError, match=r"broken.evaluations\.jsonl:2: malformed"):
         report(broken, tmp_path / "out", plot=False)
+    (broken / "evaluations.jsonl").write_text(f'{lines[0]}\n{{"iteration": 1, "samp')
+    with pytest.warns(UserWarning, match=r"evaluations\.jsonl:2: skipping a half-written"):
+        report(broken, tmp_path / "out", plot=False)
+    assert summary_of(tmp_path / "out")["walker"]["hurdles"]["hsd3"]["samples"] == 1000
 
 
 def test_empty_evaluations_skipped_with_warning(tmp_path):
@@ -229,6 +246,24 @@ def test_empty_evaluations_skipped_with_warning(tmp_path):
     with pytest.warns(UserWarning, match="no evaluations"):
         res = report(tmp_path, tmp_path / "out", plot=False)
     assert res["groups"] == 1 and "sac" not in summary_of(tmp_path / "out")["walker"]["hurdles"]
+    # A task run stopped before writing evaluations.jsonl is named too; a pre-training run's
+    # config.json (no method) is not a task run.
+    (tmp_path / "fresh" / "evaluations.jsonl").unlink()
+    (tmp_path / "skills").mkdir()
+    (tmp_path / "skills" / "config.json").write_text(json.dumps({"robot": "walker"}))
+    with pytest.warns(UserWarning) as caught:
+        report(tmp_path, tmp_path / "out", plot=False)
+    messages = [str(w.message) for w in caught]
+    assert any("fresh has no evaluations.jsonl" in m for m in messages), messages
+    assert not any("skills" in m for m in messages), messages
+
+
+def test_task_columns_in_the_papers_order(tmp_path):
+    for i, task in enumerate(("pole_balance", "stairs", "hurdles")):  # found in this order
+        write_run(tmp_path / f"{i}", "sac", seeds(0), [(1000, [1.0])], task=task)
+    report(tmp_path, tmp_path / "out", plot=False)
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "| Method | hurdles | stairs | pole_balance |" in table
 
 
 def test_curves_png(tmp_path):

@@ -24,7 +24,8 @@ Outputs in `out_dir`:
     checkpoints/        orbax checkpoints of the whole state (`--resume` continues from the last)
     final_evaluation.json   the last evaluation; `stopped_by_time_budget` if `time_budget_min` ended
                         the run before `run.iterations` (`--resume` continues it)
-Non-finite parameters are never checkpointed: the run stops with an error instead.
+Non-finite parameters are never checkpointed or evaluated: after every chunk the driver checks
+each run's parameters, and a run that diverged stops the job with an error naming its seed.
 """
 
 from __future__ import annotations
@@ -270,6 +271,14 @@ class MultiRun(CompiledCalls):
     def _eval_states(self) -> Any:
         return self._call("reset_eval", jax.jit(self.eval_states), ())
 
+    def finite_runs(self, state: Any) -> jax.Array:
+        """(R,) bool: whether every floating leaf of a run's agent is finite."""
+        leaves = [x for x in jax.tree.leaves(state.agent) if jnp.issubdtype(x.dtype, jnp.floating)]
+        return jnp.stack([jnp.isfinite(x).reshape(x.shape[0], -1).all(1) for x in leaves]).all(0)
+
+    def finite_runs_call(self, state: Any) -> np.ndarray:
+        return np.asarray(jax.device_get(self._call("finite", jax.jit(self.finite_runs), (state,))))
+
     def eval_call(self, state: Any, key: jax.Array) -> dict[str, np.ndarray]:
         """Evaluation of every run on the fixed episodes, as host arrays (R, episodes)."""
         args = (state, self._eval_states, key)
@@ -406,6 +415,26 @@ def train(
             bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
             if bad:
                 record["nonfinite_metrics"] = ",".join(bad)
+            # Every chunk, not only before a checkpoint (the default is one at the end): a run
+            # that diverged would otherwise train on for the rest of the schedule, its NaN
+            # actions scored as falls in every evaluation, and then the whole job end unsaved.
+            if not (finite := mr.finite_runs_call(state)).all():
+                runs = config.runs()
+                diverged = [i for i, ok in enumerate(finite) if not ok]
+                names = [f"run {i} (seed {runs[i]['seed']}"
+                         + (f", goal space {runs[i]['goal_space']})" if runs[i]["goal_space"]
+                            else ")") for i in diverged]  # fmt: skip
+                record["nonfinite_runs"] = ",".join(map(str, diverged))  # as nonfinite_metrics
+                driver.log(logger, record, start=start_iter, total=run_cfg.iterations,
+                           progress=progress, line=f"iter {it}: diverged {names}")  # fmt: skip
+                last = ckpt.latest_step() if ckpt is not None else None
+                raise FloatingPointError(
+                    f"non-finite parameters at iteration {it} in {', '.join(names)} of "
+                    f"{mr.num_runs} runs: stopped before evaluating or checkpointing them (the "
+                    f"last good checkpoint is step {last}; `--checkpoint-every` keeps the "
+                    "progress of long runs). Train the other runs alone, or lower the "
+                    "learning rates."
+                )
             if done.due(run_cfg.eval_every):
                 key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
                 last_eval = mr.eval_call(state, key)

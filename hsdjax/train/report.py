@@ -24,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+# Table 1's column order (hsdjax.envs.BENCHMARK_TASKS; not imported, which would load JAX and
+# MuJoCo into a report of JSON files).
+TASK_ORDER = ("hurdles", "limbo", "hurdles_limbo", "stairs", "gaps", "goal_wall", "pole_balance")
 METHODS = {"hsd3": "HSD-3", "sd": "SD", "sd_star": "SD*", "hsd_bandit": "HSD-Bandit", "sac": "SAC"}
 # Per-run config fields (config.json's "run") that do not change what is learned: runs differing
 # only in these pool; any other difference (a preset value, forward shaping, env overrides) is a
@@ -40,7 +43,17 @@ def find_runs(paths: Iterable[str | Path]) -> list[Path]:
         for cfg in sorted(p.rglob("config.json")):
             if (cfg.parent / "evaluations.jsonl").is_file():
                 found.setdefault(cfg.parent.resolve(), cfg.parent)
+            elif _is_task_run(cfg):  # stopped before its first evaluation (pre-training: none)
+                warnings.warn(f"{cfg.parent} has no evaluations.jsonl yet: skipping it",
+                              stacklevel=2)  # fmt: skip
     return list(found.values())
+
+
+def _is_task_run(cfg: Path) -> bool:
+    try:
+        return "method" in json.loads(cfg.read_text())
+    except (OSError, json.JSONDecodeError, TypeError):
+        return False
 
 
 def _read_run(run_dir: Path, metric: str) -> dict | None:
@@ -56,14 +69,22 @@ def _read_run(run_dir: Path, metric: str) -> dict | None:
     if not runs or (method == "sd_star" and None in spaces):
         raise ValueError(f"{cfg_path}: no runs, or an sd_star run without a goal_space")
     by_iter: dict = {}
-    for n, line in enumerate(ev_path.read_text().splitlines(), 1):
+    lines = ev_path.read_text().splitlines()
+    last = max((n for n, line in enumerate(lines, 1) if line.strip()), default=0)
+    for n, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
             rec = json.loads(line)
+        except json.JSONDecodeError as e:
+            if n == last:  # a run killed while writing its last evaluation
+                warnings.warn(f"{ev_path}:{n}: skipping a half-written last line", stacklevel=2)
+                continue
+            raise ValueError(f"{ev_path}:{n}: malformed evaluation line ({e!r})") from e
+        try:
             samples, vals = int(rec["samples"]), np.asarray(rec[f"{metric}_mean"], float)
             it = rec["iteration"]
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{ev_path}:{n}: malformed evaluation line ({e!r})") from e
         bad = [
             k
@@ -111,12 +132,22 @@ def _pool(key: tuple, segs: list[tuple], at_samples: float | None) -> dict:
     mean, std = vals.mean(axis=1), vals.std(axis=1)  # ddof=0, as the table's footnote says
     i = len(xs) - 1 if at_samples is None else int(np.argmin(np.abs(xs - at_samples)))
     seeds = [seed for *_, ss in segs for seed in ss]
+    # Directories that ended at different samples pool at the last samples they all have: the
+    # later evaluations of the longer ones are left out, and the cell says where it is from.
+    cut = at_samples is None and max(int(s[-1]) for _, s, _, _ in segs) > xs[-1]
+    if cut:
+        warnings.warn(
+            f"{'/'.join(map(str, key[:3]))}: pooled at {int(xs[-1])} samples, the last "
+            f"evaluation all of {[str(d) for d, *_ in segs]} have (some ran longer)",
+            stacklevel=3,
+        )
     return {
         "final_mean": _f(mean[i]),
         "final_std": _f(std[i]),
         "seeds": seeds,
         "n": len(seeds),
         "samples": int(xs[i]),
+        "pooled_short": bool(cut),
         "dirs": sorted({str(d) for d, *_ in segs}),
         "curve": {
             "samples": xs.tolist(),
@@ -177,7 +208,7 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         else f"at ~{_fmt_samples(at_samples)} samples (the nearest evaluation)"
     )
     out = [f"Mean evaluation {metric}, {when}; mean ± std across seeds (n seeds).", ""]
-    any_uneven = any_far = False
+    any_uneven = any_far = any_short = False
 
     def far(s: dict) -> bool:  # no evaluation near the asked samples (e.g. the run ended before)
         return at_samples is not None and abs(s["samples"] - at_samples) > 0.1 * at_samples
@@ -196,9 +227,17 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         any_uneven = any_uneven or any(uneven.values())
         for m in (m for m in METHODS if any(m in by_m for by_m in tasks.values())):
             row = {t: by_m.get(m) for t, by_m in tasks.items()}
-            any_far = any_far or any(far(s) for s in row.values() if s is not None)
+            present = [s for s in row.values() if s is not None]
+            any_far = any_far or any(far(s) for s in present)
+            any_short = any_short or any(s.get("pooled_short", False) for s in present)
             cells = [
-                "–" if s is None else _cell(s, _rank(s) == best[t] < math.inf, uneven[t] or far(s))
+                "–"
+                if s is None
+                else _cell(
+                    s,
+                    _rank(s) == best[t] < math.inf,
+                    uneven[t] or far(s) or s.get("pooled_short", False),
+                )
                 for t, s in row.items()
             ]
             out.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
@@ -216,6 +255,11 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
         "std: population standard deviation (ddof=0) across seeds; n: number of seeds. "
         "SD*: the goal space with the best final mean in its sweep (bold there)."
     )
+    if any_short:
+        out.append(
+            '\n"at N" also marks seeds pooled from directories that ended at different samples: '
+            "the cell is at the last evaluation all of them have (the longer ones ran on)."
+        )
     if any_uneven and at_samples is None:
         out.append(
             '\n"at N": the environment samples of that evaluation, given where a task\'s '
@@ -329,6 +373,11 @@ def report(
         entries.append({"goal_space": gs, **stats})
         entries.sort(key=_rank)
         by_m["sd_star"] = entries[0]
+    order = {t: i for i, t in enumerate(TASK_ORDER)}  # the paper's columns, not disk order
+    results = {
+        robot: dict(sorted(tasks.items(), key=lambda kv: order.get(kv[0], len(order))))
+        for robot, tasks in results.items()
+    }
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table, summary, curves = out_dir / "table.md", out_dir / "summary.json", out_dir / "curves.png"
