@@ -258,6 +258,17 @@ def test_empty_evaluations_skipped_with_warning(tmp_path):
     assert not any("skills" in m for m in messages), messages
 
 
+def test_a_column_of_mixed_presets_is_flagged(tmp_path):
+    write_run(tmp_path / "h", "hsd3", seeds(0), [(1000, [1.0])], run={"preset": "paper"})
+    write_run(tmp_path / "s", "sac", seeds(0), [(1000, [2.0])], run={"preset": "smoke"})
+    with pytest.warns(UserWarning, match=r"walker/hurdles: runs of different presets"):
+        report(tmp_path, tmp_path / "out", plot=False)
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert (
+        "Mixed presets in one column (not comparable): walker/hurdles ['paper', 'smoke']" in table
+    )
+
+
 def test_task_columns_in_the_papers_order(tmp_path):
     for i, task in enumerate(("pole_balance", "stairs", "hurdles")):  # found in this order
         write_run(tmp_path / f"{i}", "sac", seeds(0), [(1000, [1.0])], task=task)

@@ -360,6 +360,16 @@ def report(
     experiment = {r["dir"]: r["experiment"] for r in runs}
     for key, group in segs.items():
         _check_poolable(key, group, experiment)
+    # Methods of one task column may differ in method settings, but a column of a `paper` run
+    # beside a `smoke` one (the CLI's default) compares nothing: warn and say so in the table.
+    presets: dict[tuple, set] = {}
+    for r in runs:
+        if (name := r["experiment"].get("preset")) is not None:  # None: no "run" config
+            presets.setdefault((r["robot"], r["task"]), set()).add(name)
+    mixed = {k: sorted(v) for k, v in presets.items() if len(v) > 1}
+    for (robot, task), names in mixed.items():
+        warnings.warn(f"{robot}/{task}: runs of different presets {names} in one column",
+                      stacklevel=2)  # fmt: skip
     results: dict[str, dict[str, dict[str, dict]]] = {}
     sweep: dict[str, dict[str, list[dict]]] = {}
     for key, group in segs.items():
@@ -381,7 +391,14 @@ def report(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table, summary, curves = out_dir / "table.md", out_dir / "summary.json", out_dir / "curves.png"
-    table.write_text(_table(results, sweep, metric, at_samples))
+    text = _table(results, sweep, metric, at_samples)
+    if mixed:
+        text += (
+            "\nMixed presets in one column (not comparable): "
+            + "; ".join(f"{robot}/{task} {names}" for (robot, task), names in mixed.items())
+            + ".\n"
+        )
+    table.write_text(text)
     summary.write_text(json.dumps({**results, "sd_star_sweep": sweep}, indent=1))
     if plot:  # last, so a missing matplotlib still leaves the table and summary
         _plot(results, metric, curves)
