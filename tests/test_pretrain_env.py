@@ -695,11 +695,22 @@ def test_refresh_initial_states_replaces_consumed_caches_only():
     tree_allclose(row(again.data, refreshed[0]), row(new.init_data, refreshed[0]))
 
 
+class FirstRowResets:
+    """Stands in for the environment where a test checks only which caches a refresh replaces:
+    its fresh initial state is a copy of row 0's, so no physics is compiled."""
+
+    def __init__(self, states):
+        self.row = jax.tree.map(lambda x: x[0], states.init_data)
+
+    def initial_data(self, key):
+        return self.row
+
+
 def test_refresh_picks_consumed_caches_at_random_so_none_waits_forever():
     # A backlog larger than `count` at every call (all B caches used, 2 refreshed per call): a
     # fixed order refreshed rows 0 and 1 every time and never the others.
-    env = compiled("walker")[0]
     s = base_states("walker")
+    env = FirstRowResets(s)
     s = s.replace(init_used=jnp.ones_like(s.init_used))
     refresh = jax.jit(lambda st, key: refresh_initial_states(env, st, key, 2))
     picked = np.zeros(B, int)
@@ -715,8 +726,8 @@ def test_refresh_picks_consumed_caches_at_random_so_none_waits_forever():
 
 def test_refresh_schedule_follows_the_rate_of_resets():
     # maybe_refresh_initial_states: every `period` steps, and as soon as `count` caches are used.
-    env = compiled("walker")[0]
     s = base_states("walker")
+    env = FirstRowResets(s)
     refresh = jax.jit(
         lambda st, t: maybe_refresh_initial_states(env, st, jax.random.key(3), t, 8, 3)
     )
