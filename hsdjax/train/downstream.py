@@ -273,7 +273,7 @@ class MultiRun(CompiledCalls):
 
     def finite_runs(self, state: Any) -> jax.Array:
         """(R,) bool: whether every floating leaf of a run's agent is finite."""
-        leaves = [x for x in jax.tree.leaves(state.agent) if jnp.issubdtype(x.dtype, jnp.floating)]
+        leaves = driver.floating_leaves(state.agent)
         return jnp.stack([jnp.isfinite(x).reshape(x.shape[0], -1).all(1) for x in leaves]).all(0)
 
     def finite_runs_call(self, state: Any) -> np.ndarray:
@@ -345,6 +345,12 @@ def evaluation_line(evaluation: dict, iteration: int, samples: int) -> dict:
 
 
 RESUME_MAY_CHANGE = ("run.iterations", "time_budget_min", "checkpoint_every")
+
+
+def _run_name(index: int, run: dict) -> str:
+    """'run 1 (seed 0, goal space x)' for one of `DownstreamConfig.runs()`."""
+    space = f", goal space {run['goal_space']}" if run["goal_space"] else ""
+    return f"run {index} (seed {run['seed']}{space})"
 
 
 def train(
@@ -419,11 +425,8 @@ def train(
             # that diverged would otherwise train on for the rest of the schedule, its NaN
             # actions scored as falls in every evaluation, and then the whole job end unsaved.
             if not (finite := mr.finite_runs_call(state)).all():
-                runs = config.runs()
                 diverged = [i for i, ok in enumerate(finite) if not ok]
-                names = [f"run {i} (seed {runs[i]['seed']}"
-                         + (f", goal space {runs[i]['goal_space']})" if runs[i]["goal_space"]
-                            else ")") for i in diverged]  # fmt: skip
+                names = [_run_name(i, config.runs()[i]) for i in diverged]
                 record["nonfinite_runs"] = ",".join(map(str, diverged))  # as nonfinite_metrics
                 driver.log(logger, record, start=start_iter, total=run_cfg.iterations,
                            progress=progress, line=f"iter {it}: diverged {names}")  # fmt: skip

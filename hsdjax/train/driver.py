@@ -87,11 +87,15 @@ def save_if_due(ckpt, done: ChunkDone, every: int, state: Any, params: Any, conf
     ckpt.save(done.iteration, state, config)
 
 
+def floating_leaves(tree: Any) -> list:
+    """The leaves of `tree` that can hold a NaN (integer counters and PRNG keys cannot)."""
+    return [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+
+
 def all_finite(tree: Any) -> bool:
     """Whether every floating leaf of `tree` is finite (one device reduction per leaf; called
     only before a checkpoint or an export)."""
-    leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in floating_leaves(tree))
 
 
 def require_finite(tree: Any, what: str) -> None:
@@ -100,4 +104,6 @@ def require_finite(tree: Any, what: str) -> None:
         raise FloatingPointError(f"non-finite {what}")
 
 
-__all__ = ["ChunkDone", "all_finite", "chunks", "log", "require_finite", "save_if_due"]
+__all__ = [
+    "ChunkDone", "all_finite", "chunks", "floating_leaves", "log", "require_finite", "save_if_due",
+]  # fmt: skip

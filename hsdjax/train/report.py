@@ -201,7 +201,7 @@ def _cell(s: dict, bold: bool = False, with_samples: bool = False) -> str:
     return (f"**{text}**" if bold else text) + at
 
 
-def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) -> str:
+def _table(results: dict, sweep: dict, metric: str, at_samples: float | None, mixed: dict) -> str:
     when = (
         "final = last evaluation"
         if at_samples is None
@@ -229,14 +229,14 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
             row = {t: by_m.get(m) for t, by_m in tasks.items()}
             present = [s for s in row.values() if s is not None]
             any_far = any_far or any(far(s) for s in present)
-            any_short = any_short or any(s.get("pooled_short", False) for s in present)
+            any_short = any_short or any(s["pooled_short"] for s in present)
             cells = [
                 "–"
                 if s is None
                 else _cell(
                     s,
                     _rank(s) == best[t] < math.inf,
-                    uneven[t] or far(s) or s.get("pooled_short", False),
+                    uneven[t] or far(s) or s["pooled_short"],
                 )
                 for t, s in row.items()
             ]
@@ -270,6 +270,12 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None) ->
             '\n"at N": the environment samples of the evaluation nearest to '
             f"~{_fmt_samples(at_samples)}, given where a task's methods differ there"
             + (" or where it is more than 10% away (the run ended before)." if any_far else ".")
+        )
+    if mixed:
+        out.append(
+            "\nMixed presets in one column (not comparable): "
+            + "; ".join(f"{robot}/{task} {names}" for (robot, task), names in mixed.items())
+            + "."
         )
     return "\n".join(out) + "\n"
 
@@ -391,14 +397,7 @@ def report(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table, summary, curves = out_dir / "table.md", out_dir / "summary.json", out_dir / "curves.png"
-    text = _table(results, sweep, metric, at_samples)
-    if mixed:
-        text += (
-            "\nMixed presets in one column (not comparable): "
-            + "; ".join(f"{robot}/{task} {names}" for (robot, task), names in mixed.items())
-            + ".\n"
-        )
-    table.write_text(text)
+    table.write_text(_table(results, sweep, metric, at_samples, mixed))
     summary.write_text(json.dumps({**results, "sd_star_sweep": sweep}, indent=1))
     if plot:  # last, so a missing matplotlib still leaves the table and summary
         _plot(results, metric, curves)
