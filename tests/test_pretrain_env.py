@@ -743,3 +743,44 @@ def test_refresh_schedule_follows_the_rate_of_resets():
     used[6] = True
     s3 = s.replace(init_used=jnp.asarray(used))
     np.testing.assert_array_equal(np.asarray(refresh(s3, jnp.int32(5)).init_used), False)
+
+
+def test_vmapped_runs_compute_a_refresh_only_when_one_is_due_and_each_keeps_its_own():
+    # Under a vmap over runs (`axis_name`), the refresh runs when any run is due, only those
+    # runs keep it, and a step where none is due computes no refresh at all.
+    s = base_states("walker")
+    computed = []
+
+    class CountingResets(FirstRowResets):
+        def initial_data(self, key):
+            jax.debug.callback(lambda: computed.append(1))
+            return super().initial_data(key)
+
+    env = CountingResets(s)
+
+    def used(rows):
+        return s.replace(init_used=jnp.zeros_like(s.init_used).at[jnp.asarray(rows)].set(True))
+
+    def vmapped(axis_name):
+        one = lambda st, k: maybe_refresh_initial_states(env, st, k, jnp.int32(5), 8, 3, axis_name)  # noqa: E731
+        return jax.jit(jax.vmap(one, axis_name="runs"))
+
+    def stack(*runs):
+        return jax.tree.map(lambda *x: jnp.stack(x), *runs)
+
+    keys = jax.random.split(jax.random.key(3), 2)
+    due, waiting = used([1, 4, 6]), used([1, 4])  # count 3: the first is due, the second not
+    out = vmapped("runs")(stack(due, waiting), keys)
+    alone = jax.jit(lambda st, k: maybe_refresh_initial_states(env, st, k, jnp.int32(5), 8, 3))
+    tree_allclose(jax.tree.map(lambda x: x[0], out), alone(due, keys[0]))
+    tree_allclose(jax.tree.map(lambda x: x[1], out), waiting)
+    np.testing.assert_array_equal(np.asarray(out.init_used[0]), False)
+
+    neither = stack(waiting, waiting)
+    for axis_name, expect_computed in ((None, True), ("runs", False)):
+        computed.clear()
+        tree_allclose(vmapped(axis_name)(neither, keys), neither)
+        jax.effects_barrier()
+        # Without the axis name (the counter's own check) the per-run predicate makes the
+        # branch a select, computed and thrown away at every step.
+        assert bool(computed) == expect_computed, (axis_name, len(computed))

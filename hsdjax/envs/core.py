@@ -168,7 +168,13 @@ def refresh_count(num_envs: int) -> int:
 
 
 def maybe_refresh_initial_states(
-    env: RobotEnv, states: State, key: jax.Array, t: jax.Array, period: int, count: int
+    env: RobotEnv,
+    states: State,
+    key: jax.Array,
+    t: jax.Array,
+    period: int,
+    count: int,
+    axis_name: str | None = None,
 ) -> State:
     """Refreshes `count` consumed caches at every `period`-th step `t`, and as soon as `count`
     caches are consumed (whatever the step), so that the supply of fresh states follows the rate
@@ -177,10 +183,20 @@ def maybe_refresh_initial_states(
     states. An environment still starts from a used state if it resets twice before the next
     refresh, i.e. within `period` steps and before `count` others reset. One refresh costs a
     physics step of `count` environments (on a GPU about one step's latency), taken only when
-    due: the predicate is one for the whole batch (under a vmap over runs it is per run, and
-    `lax.cond` becomes a select that computes the refresh at every step).
+    due. `axis_name`: the vmap axis of independent runs, if `states` is one run of several.
+    Without it, a per-run predicate would turn `lax.cond` into a select that computes the
+    refresh at every step; with it, the refresh is computed when any run is due and kept only by
+    the runs that are, so each run's result is the one it would get alone.
     """
     due = (t % period == period - 1) | (jnp.sum(states.init_used) >= count)
-    return jax.lax.cond(
-        due, lambda s: refresh_initial_states(env, s, key, count), lambda s: s, states
-    )
+
+    def refresh(s: State) -> State:
+        fresh = refresh_initial_states(env, s, key, count)
+        if axis_name is None:
+            return fresh
+        return jax.tree.map(lambda new, old: jnp.where(due, new, old), fresh, s)
+
+    if axis_name is not None:
+        due_somewhere = jax.lax.psum(due.astype(jnp.int32), axis_name) > 0
+        return jax.lax.cond(due_somewhere, refresh, lambda s: s, states)
+    return jax.lax.cond(due, refresh, lambda s: s, states)

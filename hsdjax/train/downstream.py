@@ -58,6 +58,7 @@ from hsdjax.train.config_checks import check_choice, check_ints, check_time_budg
 METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
 SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
 EVAL_SEED = hsd3_train.EVAL_SEED
+RUN_AXIS = "runs"  # the vmap axis of independent runs in `MultiRun.chunk`
 
 RunConfig = hsd3_train.HSD3TrainConfig | flat_sac.FlatSACConfig
 
@@ -233,10 +234,15 @@ class MultiRun(CompiledCalls):
 
         return jax.vmap(one, out_axes=self.axes)(keys, per_run)
 
+    @functools.cached_property
+    def _vmapped_trainer(self) -> Any:
+        """The trainer as `chunk` vmaps it: told the runs' axis name (see its `run_axis`)."""
+        return dataclasses.replace(self.trainer, run_axis=RUN_AXIS)
+
     def chunk(self, state: Any, length: int) -> tuple[Any, dict]:
-        axes = self.axes
-        run = jax.vmap(lambda s: self.trainer.chunk(s, length), in_axes=(axes,),
-                       out_axes=(axes, 0))  # fmt: skip
+        axes, trainer = self.axes, self._vmapped_trainer
+        run = jax.vmap(lambda s: trainer.chunk(s, length), in_axes=(axes,), out_axes=(axes, 0),
+                       axis_name=RUN_AXIS)  # fmt: skip
         return run(state)
 
     def evaluate(self, state: Any, eval_states: Any, key: jax.Array) -> dict:

@@ -269,6 +269,9 @@ class FlatSACTrainer(SingleRunTrainer):
     env: envs_lib.RobotEnv
     agent: sac_lib.SAC
     compiler_options: tuple[tuple[str, Any], ...] = ()  # XLA options for every compilation
+    # The vmap axis over independent runs when `chunk` is vmapped (`downstream.MultiRun`), so
+    # that the cached-reset refresh stays a real branch (`envs.maybe_refresh_initial_states`).
+    run_axis: str | None = None
 
     @property
     def obs_size(self) -> int:
@@ -379,8 +382,9 @@ class FlatSACTrainer(SingleRunTrainer):
         ep_ret = jnp.where(done, 0.0, ep_ret)
         if cfg.refresh_period:
             nxt = envs_lib.maybe_refresh_initial_states(
-                self.env, nxt, k_ref, t, cfg.refresh_period, envs_lib.refresh_count(cfg.num_envs)
-            )
+                self.env, nxt, k_ref, t, cfg.refresh_period,
+                envs_lib.refresh_count(cfg.num_envs), axis_name=self.run_axis,
+            )  # fmt: skip
         return (nxt, rb, ep_ret, key, actor_params, warm), stats
 
     # -- one iteration -------------------------------------------------------------------------

@@ -366,6 +366,9 @@ class HSD3Trainer(SingleRunTrainer):
     skill: Skill
     agent: hsd3_lib.HSD3
     compiler_options: tuple[tuple[str, Any], ...] = ()  # XLA options for every compilation
+    # The vmap axis over independent runs when `chunk` is vmapped (`downstream.MultiRun`), so
+    # that the cached-reset refresh stays a real branch (`envs.maybe_refresh_initial_states`).
+    run_axis: str | None = None
 
     @property
     def goal_space(self):
@@ -558,8 +561,9 @@ class HSD3Trainer(SingleRunTrainer):
         ep_ret = jnp.where(done, 0.0, ep_ret)
         if cfg.refresh_period:
             nxt = envs_lib.maybe_refresh_initial_states(
-                self.env, nxt, k_ref, t, cfg.refresh_period, envs_lib.refresh_count(cfg.num_envs)
-            )
+                self.env, nxt, k_ref, t, cfg.refresh_period,
+                envs_lib.refresh_count(cfg.num_envs), axis_name=self.run_axis,
+            )  # fmt: skip
         params = (policy_params, skill_params)
         return (nxt, option, buf, rb, ep_ret, bandit, key, params, warm), stats
 
