@@ -24,7 +24,7 @@ never collide with the floor or with each other.
 Episode rules common to all tasks: a fall or a physics error (or Gaps' lava) gives reward -1
 and ends the episode (terminal); the time limit (1000 steps, GoalWall 250) ends it without
 being terminal (bootstrap). `info["score"]` is the task reward without the fall penalty (the
-published evaluation metric), `info["episode_score"]` its running sum.
+published evaluation metric; 0 on a step that falls), `info["episode_score"]` its running sum.
 """
 
 from __future__ import annotations
@@ -320,12 +320,14 @@ class TaskEnv(RobotEnv):
         progress = jnp.maximum(task.progress, self.passed(course, self.torso_x(data)))
         task_reward, ended, failed = self.outcome(data, course, events, features)
         score = (progress - task.progress).astype(jnp.float32) + task_reward
-        score = jnp.where(physics_ok & ~failed & jnp.isfinite(score), score, 0.0)
+        # A fall, a failure or a physics error scores 0 (the README's deviations: published, a
+        # fall step still scores what it passed), so `episode_score` is the sum of `score`.
         penalized = invalid | failed
+        score = jnp.where(~penalized & jnp.isfinite(score), score, 0.0)
         reward = jnp.where(penalized, -1.0, score)
         terminal = invalid | ended | failed
         reset = terminal | (state.steps + 1 >= self.config.episode_length)
-        episode_score = task.score + jnp.where(invalid, 0.0, score)  # falls score 0
+        episode_score = task.score + score
         next_task = TaskState(course, progress, episode_score)
         next_obs = self.observe(data, course, progress, features)
 
