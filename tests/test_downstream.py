@@ -24,7 +24,7 @@ import pytest
 from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream, make_pretrain
 from hsdjax.train import preset as pretrain_preset
-from hsdjax.train.checkpoint import Checkpointer, export_skill
+from hsdjax.train.checkpoint import Checkpointer, export_skill, skill_digest
 from hsdjax.train.hsd3 import FAST_COMPILE, BanditWindow, make_trainer
 from hsdjax.train.report import report
 
@@ -180,7 +180,7 @@ def test_sd_star_runs_each_goal_space_alone(sd_star):
     assert [json.loads(x)["iteration"] for x in lines] == [3, 6]
 
 
-def test_resume_matches_uninterrupted_run(sd_star, tmp_path):
+def test_resume_matches_uninterrupted_run(sd_star, tmp_path, monkeypatch):
     # A copy of the run as if killed after its step-3 checkpoint, resumed to the end (with the
     # compiled programs of the first run: the same configuration but for the checkpoint
     # interval, which --resume may change).
@@ -198,11 +198,35 @@ def test_resume_matches_uninterrupted_run(sd_star, tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(resumed.state.iteration), [6, 6])
     assert resumed.evaluations[-1]["return"] == result.evaluations[-1]["return"]
+
+    # The iterations logged after the step-3 checkpoint are logged again, not twice.
+    def logged(path):
+        return [json.loads(line)["iteration"] for line in path.read_text().splitlines()]
+
+    for name in ("metrics.jsonl", "evaluations.jsonl"):
+        assert logged(killed / name) == logged(out / name), name
     other = dataclasses.replace(result.config, goal_spaces=("x",))
     with pytest.raises(ValueError, match="different configuration"):
         downstream.train(other, out_dir=killed, resume=True, progress=False)
     with pytest.raises(ValueError, match=r"another configuration \(fields \['goal_spaces', "):
         downstream.train(other, out_dir=killed, multirun=result.multirun)
+    # The skill moved (e.g. with a pipeline's --out): the same run, so --resume goes on (its
+    # skill parameters are the checkpoint's); config.json names the skill by content as well.
+    moved = tmp_path / "moved_skill"
+    shutil.copytree(result.config.skill, moved)
+
+    class Built(Exception):
+        pass
+
+    def built(*args, **kwargs):
+        raise Built  # past the configuration check: nothing need compile again
+
+    monkeypatch.setattr(downstream, "make_multirun", built)
+    with pytest.raises(Built):
+        downstream.train(dataclasses.replace(sparser, skill=str(moved)), out_dir=killed,
+                         resume=True, progress=False)  # fmt: skip
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["skill_digest"] == skill_digest(moved) == skill_digest(result.config.skill)
 
 
 def test_time_budget_stops_at_a_chunk_and_resume_finishes_the_run(sd_star, tmp_path):

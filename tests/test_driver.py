@@ -61,3 +61,26 @@ def test_require_finite_names_what_it_guards():
         driver.require_finite({"w": jnp.array([1.0, jnp.inf])}, "parameters at iteration 7")
     with pytest.raises(FloatingPointError):
         driver.require_finite([jnp.zeros(2, jnp.bfloat16), jnp.array([jnp.nan])], "x")
+
+
+def test_a_resumed_log_drops_the_records_past_its_checkpoint(tmp_path):
+    from hsdjax.train.logging import drop_records_after
+
+    log = tmp_path / "metrics.jsonl"
+    lines = ['{"iteration": 3, "x": 1}', '{"note": "no iteration"}', '{"iteration": 6, "x": 2}',
+             '{"iteration": 9, "x": 3}', '{"iteration": 12, "x"']  # fmt: skip
+    log.write_text("\n".join(lines))  # the last one half-written (a kill mid-write)
+    drop_records_after(log, 6)
+    assert log.read_text().splitlines() == lines[:3]
+    drop_records_after(tmp_path / "absent.jsonl", 6)  # nothing logged yet: nothing to do
+    assert not (tmp_path / "absent.jsonl").exists()
+
+
+def test_config_changes_name_the_nested_field_that_differs():
+    from hsdjax.train.checkpoint import config_changes
+
+    saved = {"method": "sd", "goal_spaces": ["x"], "run": {"batch_size": 256, "iterations": 5}}
+    now = {"method": "sd", "goal_spaces": ("x",), "run": {"batch_size": 512, "iterations": 9}}
+    assert config_changes(saved, now, ("run.iterations",)) == ["run.batch_size"]
+    assert config_changes(saved, {**now, "run": 3}, ()) == ["run"]  # not a config any more
+    assert config_changes(saved, {**saved, "skill": "/s"}, ()) == ["skill"]

@@ -10,15 +10,17 @@ from hsdjax.train.report import report
 E = 2  # evaluation episodes per run: only the lists' shape matters to the report
 
 
-def write_run(d, method, runs, evals, robot="walker", task="hurdles", score=None, run=None):
+def write_run(d, method, runs, evals, robot="walker", task="hurdles", score=None, run=None, **top):
     """runs: [(seed, goal_space)]; evals: [(samples, [return_mean per run])]; score: a function
-    of the return giving score_mean (default: return / 100); run: config.json's per-run config."""
+    of the return giving score_mean (default: return / 100); run: config.json's per-run config;
+    top: more top-level config.json fields (e.g. skill_digest)."""
     d.mkdir(parents=True)
     cfg = {
         "robot": robot,
         "task": task,
         "method": method,
         "runs": [{"seed": s, "goal_space": g} for s, g in runs],
+        **top,
     }
     if run is not None:
         cfg["run"] = run
@@ -309,3 +311,39 @@ def test_only_one_experiment_and_each_seed_once_pool(tmp_path):
     write_run(tmp_path / "c" / "copy", "sac", seeds(0, 1), evals, run=base)
     with pytest.raises(ValueError, match="seed 0 is in both"):
         report([tmp_path / "c"], tmp_path / "out_c", plot=False)
+
+
+def test_sd_default_space_is_the_full_goal_space():
+    from hsdjax import goal_spaces as gs
+    from hsdjax.train.report import SD_DEFAULT_SPACE
+
+    for robot, space in (("walker", gs.walker_goal_space), ("humanoid", gs.humanoid_goal_space)):
+        assert SD_DEFAULT_SPACE[robot] == gs.subset_names(space())[-1]
+
+
+def test_restricted_goal_spaces_are_rows_of_their_own(tmp_path):
+    # SD on x beside the paper's SD (the full goal space), HSD-3 on two goal spaces beside HSD-3
+    # on all: four rows, none pooled into another.
+    full = "height+x+pitch+left_foot+right_foot"
+    write_run(tmp_path / "sd_x", "sd", [(0, "x"), (1, "x")], [(1000, [5.0, 7.0])])
+    write_run(tmp_path / "sd_full", "sd", [(2, full)], [(1000, [-1.0])])
+    write_run(tmp_path / "hsd3_two", "hsd3", [(0, "x|pitch")], [(1000, [1.0])])
+    write_run(tmp_path / "hsd3_all", "hsd3", [(1, None)], [(1000, [3.0])])
+    out = tmp_path / "out"
+    assert report(tmp_path, out, plot=True)["groups"] == 4
+    rows = table_rows(out)
+    assert list(rows) == ["HSD-3", "HSD-3 (x, pitch)", "SD", "SD (x)"]
+    assert rows["SD"] == ["-1.00 ± 0.00 (1)"] and rows["SD (x)"] == ["**6.00 ± 1.00 (2)**"]
+    assert summary_of(out)["walker"]["hurdles"]["sd:x"]["n"] == 2
+
+
+def test_runs_of_different_skills_do_not_pool(tmp_path):
+    evals = [(1000, [1.0])]
+    # The same skill at another path (a moved run) pools: the digest is what is compared.
+    write_run(tmp_path / "a" / "r0", "hsd3", seeds(0), evals, skill="/x/skill", skill_digest="d1")
+    write_run(tmp_path / "a" / "r1", "hsd3", seeds(1), evals, skill="/y/skill", skill_digest="d1")
+    assert report(tmp_path / "a", tmp_path / "out_a", plot=False)["groups"] == 1
+    write_run(tmp_path / "b" / "r0", "hsd3", seeds(0), evals, skill_digest="d1")
+    write_run(tmp_path / "b" / "r1", "hsd3", seeds(1), evals, skill_digest="d2")
+    with pytest.raises(ValueError, match=r"walker/hurdles/hsd3: .*\['skill_digest'\] differ"):
+        report(tmp_path / "b", tmp_path / "out_b", plot=False)

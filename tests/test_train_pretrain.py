@@ -464,6 +464,19 @@ def test_checkpointer_falls_back_when_data_is_lost(tmp_path):
     ckpt.close()
 
 
+def test_checkpointer_config_falls_back_when_it_is_damaged(tmp_path):
+    # --resume reads the config first: a truncated config of the newest step must not stop it.
+    _save_steps(tmp_path, [3, 6])
+    files = [p for p in (tmp_path / "6" / "config").rglob("*") if p.is_file()]
+    assert files
+    for p in files:
+        p.write_bytes(p.read_bytes()[: max(1, p.stat().st_size // 2)])
+    ckpt = Checkpointer(tmp_path)
+    with pytest.warns(UserWarning, match="falling back to step 3"):
+        assert ckpt.saved_config()["step"] == 3
+    ckpt.close()
+
+
 def test_checkpointer_survives_kill_during_async_save(tmp_path):
     """A process killed while orbax writes in the background leaves the last step intact."""
     script = textwrap.dedent(

@@ -41,6 +41,7 @@ Exported skill (`export_skill` / `load_skill`), a directory with:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -198,8 +199,24 @@ class Checkpointer:
         return steps
 
     def saved_config(self) -> dict:
-        """The config JSON of the latest complete checkpoint."""
-        return self._read_json(self._require_steps()[0], "config")
+        """The config JSON of the latest complete checkpoint whose config can be read: a damaged
+        latest step falls back to the one before, as `restore` does."""
+        steps = self._require_steps()
+        for i, step in enumerate(steps):
+            try:
+                return self._read_json(step, "config")
+            except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
+                if i + 1 == len(steps):
+                    raise ValueError(
+                        f"no readable checkpoint config in {self.directory} "
+                        f"({type(e).__name__}: {e})"
+                    ) from e
+                warnings.warn(
+                    f"could not read the config of checkpoint step {step} "
+                    f"({type(e).__name__}: {e}); falling back to step {steps[i + 1]}",
+                    stacklevel=2,
+                )
+        raise AssertionError("unreachable")  # _require_steps returns at least one step
 
     def restore(self, template: Any) -> Any:
         """The latest checkpoint, in the structure, dtypes and shardings of `template`.
@@ -365,9 +382,9 @@ def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
 
 
 def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ()) -> list[str]:
-    """Top-level fields in which a checkpoint's config JSON and the current config differ,
-    compared as JSON (tuples are lists); `may_change` names fields that are not compared,
-    dotted for nested ones ("run.iterations")."""
+    """The fields in which a checkpoint's config JSON and the current config differ, compared as
+    JSON (tuples are lists), dotted inside nested configs ("run.batch_size"); `may_change` names
+    fields that are not compared, dotted alike ("run.iterations")."""
     saved, current = json.loads(json.dumps(saved)), json.loads(json.dumps(current, default=str))
     for path in may_change:
         *parents, leaf = path.split(".")
@@ -375,7 +392,17 @@ def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ())
             for p in parents:
                 d = d.get(p, {})
             d.pop(leaf, None)
-    return sorted(k for k in saved.keys() | current.keys() if saved.get(k) != current.get(k))
+
+    def diff(a: dict, b: dict, prefix: str) -> list[str]:
+        out = []
+        for k in sorted(a.keys() | b.keys()):
+            if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+                out += diff(a[k], b[k], f"{prefix}{k}.")
+            elif a.get(k) != b.get(k):
+                out.append(prefix + k)
+        return out
+
+    return diff(saved, current, "")
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -481,6 +508,16 @@ def _check_goal_space(robot: str, space: gs.GoalSpace) -> None:
             f"trained with another definition ({goal_space_json(space)['names']} "
             f"low={np.asarray(space.low).tolist()} high={np.asarray(space.high).tolist()})"
         )
+
+
+def skill_digest(directory: str | Path) -> str:
+    """A digest of the exported skill's files (sha256, 16 hex digits): what identifies a skill
+    across copies and moves, e.g. for `report` to refuse pooling runs of different skills."""
+    d = Path(directory)
+    h = hashlib.sha256()
+    for name in (SKILL_FILE, POLICY_FILE):
+        h.update((d / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def load_skill(directory: str | Path) -> Skill:

@@ -51,6 +51,7 @@ from hsdjax.train.checkpoint import (
     check_run_dir,
     config_changes,
     load_skill,
+    skill_digest,
 )
 from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
@@ -350,7 +351,11 @@ def evaluation_line(evaluation: dict, iteration: int, samples: int) -> dict:
     return line
 
 
-RESUME_MAY_CHANGE = ("run.iterations", "time_budget_min", "checkpoint_every")
+# The skill may have moved (e.g. a pipeline's --out): a resumed run's skill parameters are the
+# checkpoint's, not reloaded from it.
+RESUME_MAY_CHANGE = (
+    "run.iterations", "time_budget_min", "checkpoint_every", "skill", "skill_digest"
+)  # fmt: skip
 
 
 def _run_name(index: int, run: dict) -> str:
@@ -398,18 +403,25 @@ def train(
             ckpt.close()
             raise ValueError(f"--resume with a different configuration (fields {diff})")
     mr = multirun or make_multirun(config, skill, compiler_options)
+    if config.skill is not None:  # which skill, for `report` (a path alone may move)
+        config_json["skill_digest"] = skill_digest(config.skill)
     if ckpt is None and out is not None:
         ckpt = Checkpointer(out / "checkpoints")
     state = mr.init_call()
     if resume:
         state = ckpt.restore(state)
-    logger = run_logging.RunLogger(out, config_json, progress=progress) if out else None
+    iteration_of = lambda s: int(np.asarray(s.iteration).reshape(-1)[0])  # noqa: E731
+    it = start_iter = iteration_of(state)
+    logger = None
+    if out is not None:
+        resumed_at = start_iter if resume else None
+        logger = run_logging.RunLogger(out, config_json, progress, resumed_at)
+        if resume:
+            run_logging.drop_records_after(out / "evaluations.jsonl", start_iter)
 
     evaluations: list[dict] = []
     last_eval = None
     t_start = time.perf_counter()
-    iteration_of = lambda s: int(np.asarray(s.iteration).reshape(-1)[0])  # noqa: E731
-    it = start_iter = iteration_of(state)
     try:
         calls = driver.chunks(
             mr.chunk_call, state, iteration_of=iteration_of, iterations=run_cfg.iterations,

@@ -43,7 +43,8 @@ penalty; a fall step scores 0), and `length`. The reported numbers are their mea
 
 Not implemented here: data parallelism over several devices, and the published code's
 absolute-x input of the high level. SD and HSD-Bandit use HSD-3's presets (appendix E: identical
-hyper-parameters); the published HSD-Bandit's 31,000 warm-up samples are not its preset here.
+hyper-parameters); the published configs' own learning rates, environments and HSD-Bandit's
+31,000 warm-up samples are not (the README's deviations list them).
 The `paper` preset is Table 5 per robot (its learning rates are 10x those of the published
 config, which are the dataclass defaults).
 """

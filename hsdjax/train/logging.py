@@ -1,7 +1,8 @@
 """Run logging: config.json, metrics.jsonl, TensorBoard scalars and one progress line per record.
 
     out_dir/config.json     the run's configuration, written when the logger is created
-    out_dir/metrics.jsonl   one JSON object per record (appended: a resumed run adds to it)
+    out_dir/metrics.jsonl   one JSON object per record (appended: a resumed run adds to it,
+                            after dropping the records past its checkpoint)
     out_dir/tb/             TensorBoard event files (tensorboardX), step = record["samples"]
 
 Numbers in metrics.jsonl are floats (ints stay ints); a non-finite value is written as null so
@@ -66,14 +67,45 @@ def _si(x: float) -> str:
     return f"{x:.3g}"
 
 
+def drop_records_after(path: str | Path, iteration: int) -> None:
+    """Rewrites a JSONL log without its records past `iteration` (and a half-written last line):
+    a run resumed from a checkpoint repeats the iterations it logged after that checkpoint, which
+    would otherwise be in the file twice. Lines without an iteration are kept."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # killed mid-write
+        it = rec.get("iteration") if isinstance(rec, dict) else None
+        if not isinstance(it, int) or it <= iteration:
+            kept.append(line + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept))
+    tmp.replace(path)
+
+
 class RunLogger:
     """Writes records to metrics.jsonl and TensorBoard and prints progress (see module doc)."""
 
-    def __init__(self, out_dir: str | Path, config_json: dict, progress: bool = True):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        config_json: dict,
+        progress: bool = True,
+        resumed_at: int | None = None,
+    ):
+        """`resumed_at`: the iteration of the checkpoint a resumed run starts from (its later
+        records in metrics.jsonl are dropped; TensorBoard keeps its events)."""
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.progress = progress
         (self.out_dir / "config.json").write_text(json.dumps(config_json, indent=1, default=str))
+        if resumed_at is not None:
+            drop_records_after(self.out_dir / "metrics.jsonl", resumed_at)
         self._metrics = open(self.out_dir / "metrics.jsonl", "a")  # noqa: SIM115
         self._tb = None
         try:

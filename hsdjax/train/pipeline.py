@@ -162,8 +162,8 @@ def _check_stage(run_dir: Path, config_json: dict, finished: bool, resume_may_ch
 
 
 # A downstream stage's skill path may differ: the same skill, moved with --out (pre-training
-# has no such field).
-SAME_SKILL = ("skill",)
+# has no such field); its digest is written by the stage itself, not part of the config asked for.
+SAME_SKILL = ("skill", "skill_digest")
 FINISHED_MAY_CHANGE = ("time_budget_min", "checkpoint_every") + SAME_SKILL
 
 

@@ -688,7 +688,8 @@ def pretrain(
     # Committed to the devices like the chunk's outputs: with the uncommitted arrays of `init`,
     # the second chunk call would see other argument signatures and compile the chunk again.
     state = jax.device_put(state, trainer.shardings(state))
-    logger = run_logging.RunLogger(out, config.to_json(), progress=progress) if out else None
+    resumed_at = int(state.iteration) if resume else None
+    logger = run_logging.RunLogger(out, config.to_json(), progress, resumed_at) if out else None
 
     chunk, evaluate = trainer.chunk_jit, trainer.evaluate_jit
     controllability = trainer.controllability_jit

@@ -5,7 +5,9 @@ method, and `runs`: one {"seed", "goal_space"} per vmapped run) and `evaluations
 evaluation per line; `<metric>_mean` has one value per run, `samples` counts steps per run).
 `report(paths, out_dir)` pools the seeds of each (robot, task, method), across directories
 too (on the evaluation `samples` they all have; directories of one group must hold the same
-experiment, `NOT_EXPERIMENT` aside, and each seed once), and writes to out_dir:
+experiment, `NOT_EXPERIMENT` aside, with the same skill, and each seed once), and writes to
+out_dir (a method run on other goal spaces than its default, e.g. SD on `x`, is a row of its
+own, "SD (x)"):
 - `table.md`: final mean ± std (n seeds) per method and task, the best per task in bold, and
   per task the SD* sweep (every goal space; the best one is what SD* reports);
 - `curves.png`: mean ± 1 std against samples, one panel per (robot, task);
@@ -32,6 +34,12 @@ METHODS = {"hsd3": "HSD-3", "sd": "SD", "sd_star": "SD*", "hsd_bandit": "HSD-Ban
 # only in these pool; any other difference (a preset value, forward shaping, env overrides) is a
 # different experiment and is an error to pool.
 NOT_EXPERIMENT = ("iterations", "chunk_iterations", "eval_every", "seed")
+# SD's default goal space, the full one (`gs.subset_names(...)[-1]`, checked by the tests; not
+# imported, as for TASK_ORDER): SD runs on it are the paper's SD, others get rows of their own.
+SD_DEFAULT_SPACE = {
+    "walker": "height+x+pitch+left_foot+right_foot",
+    "humanoid": "x+height+pitch+left_foot+right_foot",
+}
 METRICS = ("return", "score")
 _LISTS = ("return_mean", "score_mean", "return", "score")
 
@@ -108,10 +116,34 @@ def _read_run(run_dir: Path, metric: str) -> dict | None:
         "method": method,
         "seeds": seeds,
         "spaces": spaces,
-        "experiment": {k: v for k, v in (cfg.get("run") or {}).items() if k not in NOT_EXPERIMENT},
+        # The skill by content (downstream writes its digest; older runs have none), not by path:
+        # a skill moved or copied elsewhere is the same skill.
+        "experiment": {
+            **{k: v for k, v in (cfg.get("run") or {}).items() if k not in NOT_EXPERIMENT},
+            **({"skill_digest": cfg["skill_digest"]} if "skill_digest" in cfg else {}),
+        },
         "samples": np.array([r[0] for r in rows]),
         "values": np.stack([r[1] for r in rows]),
     }
+
+
+def _row_key(method: str, robot: str, space: str | None) -> str:
+    """The table row of a run: its method, or "method:goal spaces" where it was restricted to
+    goal spaces other than the method's default (SD's full one; all for HSD-3, HSD-Bandit)."""
+    if space is None or (method == "sd" and space == SD_DEFAULT_SPACE.get(robot)):
+        return method
+    return f"{method}:{space}"
+
+
+def _row_label(key: str) -> str:
+    method, _, space = key.partition(":")  # "x|pitch": HSD-3's restriction to x and pitch
+    return f"{METHODS[method]} ({space.replace('|', ', ')})" if space else METHODS[method]
+
+
+def _row_order(keys: Iterable[str]) -> list[str]:
+    """Rows in METHODS' order, a method's default row before its restricted ones."""
+    rank = {m: i for i, m in enumerate(METHODS)}
+    return sorted(set(keys), key=lambda k: (rank[k.partition(":")[0]], ":" in k, k))
 
 
 def _f(x) -> float | None:
@@ -225,7 +257,7 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None, mi
         # comparable, and each cell of that task says where it was taken.
         uneven = {t: len({s["samples"] for s in by_m.values()}) > 1 for t, by_m in tasks.items()}
         any_uneven = any_uneven or any(uneven.values())
-        for m in (m for m in METHODS if any(m in by_m for by_m in tasks.values())):
+        for m in _row_order(k for by_m in tasks.values() for k in by_m):
             row = {t: by_m.get(m) for t, by_m in tasks.items()}
             present = [s for s in row.values() if s is not None]
             any_far = any_far or any(far(s) for s in present)
@@ -240,7 +272,7 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None, mi
                 )
                 for t, s in row.items()
             ]
-            out.append(f"| {METHODS[m]} | " + " | ".join(cells) + " |")
+            out.append(f"| {_row_label(m)} | " + " | ".join(cells) + " |")
         for task, entries in sweep.get(robot, {}).items():
             out += [
                 "",
@@ -291,6 +323,7 @@ def _plot(results: dict, metric: str, path: Path) -> None:
             "report(..., plot=False) writes the table and summary only"
         ) from e
     panels = [(r, t, by_m) for r, tasks in results.items() for t, by_m in tasks.items()]
+    rows = _row_order(k for *_, by_m in panels for k in by_m)  # one colour per row everywhere
     ncols = min(4, len(panels))
     nrows = math.ceil(len(panels) / ncols)
     fig = Figure(figsize=(4 * ncols, 3.2 * nrows + 0.7))
@@ -298,7 +331,7 @@ def _plot(results: dict, metric: str, path: Path) -> None:
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     legend: dict[str, object] = {}
     for ax, (robot, task, by_m) in zip(axes, panels, strict=False):
-        for color, m in enumerate(METHODS):
+        for color, m in enumerate(rows):
             if (s := by_m.get(m)) is None:
                 continue
             c = s["curve"]
@@ -306,7 +339,7 @@ def _plot(results: dict, metric: str, path: Path) -> None:
             sd = np.array(c["std"], float)
             (line,) = ax.plot(x, y, color=f"C{color}", lw=1.5, marker="o" if len(x) < 3 else None)
             ax.fill_between(x, y - sd, y + sd, color=f"C{color}", alpha=0.2, lw=0)
-            legend.setdefault(METHODS[m], line)
+            legend.setdefault(_row_label(m), line)
             if m == "sd_star":  # its goal space differs per panel, so it gets its own legend
                 ax.legend([line], [f"SD* ({s['goal_space']})"], fontsize=7, loc="best")
         ax.set_title(f"{robot}: {task}")
@@ -316,7 +349,7 @@ def _plot(results: dict, metric: str, path: Path) -> None:
         ax.grid(alpha=0.3)
     for ax in axes[len(panels) :]:
         ax.set_visible(False)
-    order = [d for d in METHODS.values() if d in legend]
+    order = [_row_label(m) for m in rows if _row_label(m) in legend]
     fig.legend(
         [legend[d] for d in order], order, loc="lower center", ncol=len(order), frameon=False
     )
@@ -357,10 +390,13 @@ def report(
     # SD*'s goal spaces are separate groups until the best one is picked
     segs: dict[tuple, list[tuple]] = {}
     for r in runs:
-        spaces = r["spaces"] if r["method"] == "sd_star" else [None] * len(r["seeds"])
-        for gs in dict.fromkeys(spaces):
-            cols = [i for i, s in enumerate(spaces) if s == gs]
-            segs.setdefault((r["robot"], r["task"], r["method"], gs), []).append(
+        if r["method"] == "sd_star":  # one group per goal space of the sweep
+            groups = [("sd_star", g) for g in r["spaces"]]
+        else:
+            groups = [(_row_key(r["method"], r["robot"], g), None) for g in r["spaces"]]
+        for group in dict.fromkeys(groups):
+            cols = [i for i, g in enumerate(groups) if g == group]
+            segs.setdefault((r["robot"], r["task"], *group), []).append(
                 (r["dir"], r["samples"], r["values"][:, cols], [r["seeds"][i] for i in cols])
             )
     experiment = {r["dir"]: r["experiment"] for r in runs}
