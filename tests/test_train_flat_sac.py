@@ -1,6 +1,7 @@
 """The flat SAC baseline (reference 5.4) on the CPU: config checks, one smoke run of walker/hurdles
 with forward shaping (replay contents, the shaping term by hand, unshaped metrics), evaluation on
-the fixed seeds shared with HSD-3, and two independent runs under jax.vmap.
+the fixed seeds shared with HSD-3, two independent runs under jax.vmap, and a run stopped by its
+time budget and resumed (bitwise the uninterrupted run).
 
 Compiles a handful of small walker programs once for the module (the batched reset, the chunk,
 the evaluation rollout, an evaluation without shaping, the vmapped init and chunk); the smoke
@@ -11,6 +12,7 @@ reuse the reset's compilation.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -23,6 +25,7 @@ import pytest
 
 from hsdjax.robots import get_robot
 from hsdjax.train import downstream
+from hsdjax.train.checkpoint import Checkpointer
 from hsdjax.train.flat_sac import (
     EVAL_SEED,
     FAST_COMPILE,
@@ -288,3 +291,76 @@ def test_vmapped_runs_are_independent(multi):
         first = trainer.reset_call(trainer.env_keys(jax.random.PRNGKey(spec["seed"])))
         # (vmapped and single-run programs differ by float rounding, not by seed: 1e-3.)
         np.testing.assert_allclose(rows["obs"][r, 0, EXTRA:], first.obs.proprio[0], atol=1e-3)
+
+
+# -- checkpoint and resume ---------------------------------------------------------------------
+
+
+def _leaves(tree) -> list[tuple[str, np.ndarray]]:
+    out = []
+    for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        out.append((jax.tree_util.keystr(path), np.asarray(x)))
+    return out
+
+
+def _differing(a, b) -> list[str]:
+    la, lb = _leaves(a), _leaves(b)
+    assert [p for p, _ in la] == [p for p, _ in lb]
+    return [p for (p, x), (_, y) in zip(la, lb, strict=True)
+            if not np.array_equal(x, y, equal_nan=True)]  # fmt: skip
+
+
+def _iterations(path) -> list[int]:
+    return [json.loads(line)["iteration"] for line in path.read_text().splitlines()]
+
+
+def _stopped_after_one_chunk(multi, out):
+    """The same run in `out`, stopped by its time budget after the first chunk (iteration 3)."""
+    result, _ = multi
+    budget = dataclasses.replace(result.config, time_budget_min=1e-9)  # out of time at once
+    first = downstream.train(budget, out_dir=out, progress=False, multirun=result.multirun)
+    chunk = result.config.run.chunk_iterations
+    assert chunk < result.config.run.iterations
+    np.testing.assert_array_equal(np.asarray(first.state.iteration), [chunk, chunk])
+    assert Checkpointer(out / "checkpoints").latest_step() == chunk
+    return first
+
+
+def test_resume_matches_uninterrupted_run(multi, tmp_path):
+    result, full_out = multi
+    out = tmp_path / "split"
+    _stopped_after_one_chunk(multi, out)
+    rest = downstream.train(result.config, out_dir=out, resume=True, progress=False,
+                            multirun=result.multirun)  # fmt: skip
+    assert _differing(result.state, rest.state) == []
+    np.testing.assert_array_equal(np.asarray(rest.state.iteration), [6, 6])
+    assert rest.evaluations == [result.evaluations[-1]]
+    # The split run's logs are the uninterrupted run's: one record per chunk, no line repeated.
+    for name in ("metrics.jsonl", "evaluations.jsonl"):
+        assert _iterations(out / name) == _iterations(full_out / name) == [3, 6]
+    ev = [json.loads(line) for line in (out / "evaluations.jsonl").read_text().splitlines()]
+    full = [json.loads(x) for x in (full_out / "evaluations.jsonl").read_text().splitlines()]
+    assert ev == full
+    final = json.loads((out / "final_evaluation.json").read_text())
+    assert not final["stopped_by_time_budget"] and final["return"] == full[-1]["return"]
+
+
+@pytest.mark.parametrize("field", ["replay", "key"])
+def test_resume_without_restoring_a_part_ends_elsewhere(multi, tmp_path, monkeypatch, field):
+    # The comparison above can fail: a resume that took `field` from a fresh run instead of the
+    # checkpoint does not reach the uninterrupted run's agent.
+    result, _ = multi
+    out = tmp_path / "split"
+    _stopped_after_one_chunk(multi, out)
+    restore = Checkpointer.restore
+
+    def partial(self, template):
+        return restore(self, template).replace(**{field: getattr(template, field)})
+
+    monkeypatch.setattr(Checkpointer, "restore", partial)
+    rest = downstream.train(result.config, out_dir=out, resume=True, progress=False,
+                            multirun=result.multirun)  # fmt: skip
+    differing = _differing(result.state, rest.state)
+    assert any(p.startswith(".agent") for p in differing), differing
