@@ -65,14 +65,18 @@ def _config_options(parser: argparse.ArgumentParser, *classes) -> list[str]:
     return names
 
 
-def _env_overrides(args) -> dict:
-    env_overrides = {}
-    for item in args.env or []:
+def _name_values(args, option: str, items: list[str] | None) -> dict:
+    out = {}
+    for item in items or []:
         if "=" not in item:
-            raise SystemExit(f"hsdjax {args.command}: --env expects NAME=VALUE, got {item!r}")
+            raise SystemExit(f"hsdjax {args.command}: {option} expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
-        env_overrides[name] = _parse_value(value)
-    return env_overrides
+        out[name] = _parse_value(value)
+    return out
+
+
+def _env_overrides(args) -> dict:
+    return _name_values(args, "--env", args.env)
 
 
 def cmd_pretrain(args, field_names: list[str]) -> int:
@@ -97,11 +101,11 @@ def cmd_pretrain(args, field_names: list[str]) -> int:
 
 def _skill_dir(path: str) -> str:
     """A pre-training run directory (with skill/ inside) or the skill directory itself."""
+    from hsdjax.train.checkpoint import SKILL_FILE, skill_directory
+
     p = Path(path)
-    if (p / "skill" / "skill.json").exists():
-        return str(p / "skill")
-    if (p / "skill.json").exists():
-        return str(p)
+    if (skill_directory(p) / SKILL_FILE).exists():
+        return str(skill_directory(p))
     raise SystemExit(f"hsdjax train: no exported skill at {path} (expected {p}/skill/skill.json "
                      f"from `hsdjax pretrain --out {path}`, or a skill directory)")  # fmt: skip
 
@@ -158,14 +162,18 @@ def cmd_pipeline(args) -> int:
     from hsdjax.train import pipeline
 
     overrides = {}
-    if args.tasks:
-        overrides["tasks"] = tuple(args.tasks.split(","))
-    if args.methods:
-        overrides["methods"] = tuple(args.methods.split(","))
+    # `--tasks ""` is passed on (and refused by the config), not taken for the default
+    if args.tasks is not None:
+        overrides["tasks"] = tuple(t for t in args.tasks.split(",") if t)
+    if args.methods is not None:
+        overrides["methods"] = tuple(m for m in args.methods.split(",") if m)
     if args.seeds is not None:
         overrides["seeds"] = args.seeds
     if args.train_time_budget_min is not None:
         overrides["train_time_budget_min"] = args.train_time_budget_min
+    if train := _name_values(args, "--train-override", args.train_override):
+        base = dict(pipeline.preset(args.preset, robot=args.robot).train_overrides)
+        overrides["train_overrides"] = tuple({**base, **train}.items())
     config = pipeline.preset(args.preset, robot=args.robot, **overrides)
     print(f"pipeline {config.preset} for the {config.robot}: skills ({config.pretrain_preset}), "
           f"then {list(config.methods)} on {list(config.tasks)} with {config.seeds} seeds",
@@ -298,7 +306,8 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=0,
-                   help="iterations between checkpoints (0: only at the end)")  # fmt: skip
+                   help="iterations between checkpoints, taken at the end of the chunk "
+                   "(--chunk-iterations) where a period ends (0: only at the end)")  # fmt: skip
     p.add_argument("--time-budget-min", type=float, default=0.0,
                    help="stop (evaluated, checkpointed) after this many wall-clock minutes, "
                    "compilation included; --resume continues (0: no limit)")  # fmt: skip
@@ -347,6 +356,10 @@ def _add_pipeline(p: argparse.ArgumentParser) -> dict:
         default=None,
         help="wall-clock minutes per task and method (default: the preset's)",
     )
+    p.add_argument("--train-override", action="append", metavar="NAME=VALUE",
+                   help="a field of every training run's config on top of the preset's, e.g. "
+                   "buffer_size=300000 to fit SD*'s 93 runs (repeatable; `hsdjax train "
+                   "--help` lists the fields)")  # fmt: skip
     return {}
 
 

@@ -66,6 +66,25 @@ def test_pipeline_presets_and_errors():
     assert pipeline.preset("gpu").train_config("hurdles", "hsd3", "s").time_budget_min == 10.0
 
 
+def test_pipeline_train_overrides_and_empty_lists(monkeypatch, tmp_path):
+    seen = []
+    monkeypatch.setattr(pipeline, "run_pipeline", lambda config, out: seen.append(config))
+    main(["pipeline", "--preset", "paper", "--train-override", "buffer_size=300000",
+          "--train-override", "storage_dtype=bfloat16", "--out", str(tmp_path)])  # fmt: skip
+    (config,) = seen
+    for method in ("sd_star", "sac"):
+        run = config.train_config("hurdles", method, "s").run
+        assert (run.buffer_size, run.storage_dtype, run.preset) == (300000, "bfloat16", "paper")
+    message = _exit_message(["pipeline", "--train-override", "buffer_size", "--out", "x"])
+    assert "--train-override expects NAME=VALUE, got 'buffer_size'" in message
+    assert "unknown config field(s) ['bogus']" in _exit_message(
+        ["pipeline", "--train-override", "bogus=1", "--out", "x"]
+    )
+    # An empty list is refused, not taken for the preset's
+    assert "no tasks given" in _exit_message(["pipeline", "--tasks", "", "--out", "x"])
+    assert "no methods given" in _exit_message(["pipeline", "--methods", ",", "--out", "x"])
+
+
 def test_pipeline_continues_runs_stopped_by_their_time_budget(tmp_path):
     assert not pipeline._finished(tmp_path)  # nothing there yet
     final = tmp_path / "final_evaluation.json"

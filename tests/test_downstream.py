@@ -227,6 +227,13 @@ def test_resume_matches_uninterrupted_run(sd_star, tmp_path, monkeypatch):
                          resume=True, progress=False)  # fmt: skip
     saved = json.loads((out / "config.json").read_text())
     assert saved["skill_digest"] == skill_digest(moved) == skill_digest(result.config.skill)
+    # Fewer iterations than the checkpoint has: refused, nothing trained or rewritten.
+    fewer = dataclasses.replace(
+        result.config, run=dataclasses.replace(result.config.run, iterations=3)
+    )
+    with pytest.raises(ValueError, match="already at iteration 6, past --iterations 3"):
+        downstream.train(fewer, out_dir=out, resume=True, progress=False)
+    assert json.loads((out / "config.json").read_text()) == saved
 
 
 def test_time_budget_stops_at_a_chunk_and_resume_finishes_the_run(sd_star, tmp_path):

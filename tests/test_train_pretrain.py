@@ -282,6 +282,11 @@ def test_resume_refuses_other_config(resumed, monkeypatch):
     monkeypatch.setattr(Pretrainer, "init", lambda self, key: None)
     with pytest.raises(ValueError, match=r"different configuration.*batch_size"):
         pretrain(preset("walker", "smoke", batch_size=16), out_dir=out, resume=True)
+    # Fewer iterations than it has done: nothing to train, and config.json is left as it was.
+    saved = (out / "config.json").read_text()
+    with pytest.raises(ValueError, match="already at iteration 6, past --iterations 3"):
+        pretrain(preset("walker", "smoke", iterations=3), out_dir=out, resume=True)
+    assert (out / "config.json").read_text() == saved
 
 
 def test_non_finite_parameters_are_not_checkpointed_or_exported(smoke, tmp_path, monkeypatch):

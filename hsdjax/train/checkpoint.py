@@ -405,6 +405,25 @@ def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ())
     return diff(saved, current, "")
 
 
+def check_resume(
+    ckpt: Checkpointer, config_json: dict, may_change: tuple[str, ...], iterations: int
+) -> None:
+    """Refuses, before anything compiles, a --resume with no checkpoint, with a configuration
+    other than the checkpoint's (but for `may_change`), or with fewer `iterations` than the
+    checkpoint already has (it would train nothing and rewrite config.json to say less)."""
+    step = ckpt.latest_step()
+    if step is None:
+        raise ValueError(f"--resume: no complete checkpoint under {ckpt.directory.parent}")
+    diff = config_changes(ckpt.saved_config(), config_json, may_change)
+    if diff:
+        raise ValueError(f"--resume with a different configuration (fields {diff})")
+    if step > iterations:
+        raise ValueError(
+            f"--resume: {ckpt.directory.parent} is already at iteration {step}, past "
+            f"--iterations {iterations}: nothing to train (a larger --iterations continues it)"
+        )
+
+
 def _write_atomic(path: Path, data: bytes) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
@@ -508,6 +527,13 @@ def _check_goal_space(robot: str, space: gs.GoalSpace) -> None:
             f"trained with another definition ({goal_space_json(space)['names']} "
             f"low={np.asarray(space.low).tolist()} high={np.asarray(space.high).tolist()})"
         )
+
+
+def skill_directory(path: str | Path) -> Path:
+    """The skill directory of `path`: its `skill/` when `path` is a pre-training run directory
+    (as `hsdjax pretrain --out` writes it), else `path` itself."""
+    p = Path(path)
+    return p / "skill" if (p / "skill" / SKILL_FILE).is_file() else p
 
 
 def skill_digest(directory: str | Path) -> str:

@@ -48,10 +48,12 @@ from hsdjax.train import hsd3 as hsd3_train
 from hsdjax.train.checkpoint import (
     Checkpointer,
     Skill,
+    check_resume,
     check_run_dir,
     config_changes,
     load_skill,
     skill_digest,
+    skill_directory,
 )
 from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
@@ -166,7 +168,8 @@ def make_config(
     time_budget_min: float = 0.0,
     **overrides: Any,
 ) -> DownstreamConfig:
-    """The method's named preset with per-run field overrides; validated."""
+    """The method's named preset with per-run field overrides; validated. `skill`: the skill
+    directory, or the pre-training run directory holding it in `skill/`."""
     check_choice("method", method, METHODS)
     if method == "sac":
         run = flat_sac.preset(preset, robot, task, **overrides)
@@ -175,7 +178,8 @@ def make_config(
         run = hsd3_train.preset(preset, robot, task, method=inner, **overrides)
     config = DownstreamConfig(
         method=method, run=run, seeds=seeds, goal_spaces=tuple(goal_spaces),
-        skill=None if skill is None else str(skill), checkpoint_every=checkpoint_every,
+        skill=None if skill is None else str(skill_directory(skill)),
+        checkpoint_every=checkpoint_every,
         time_budget_min=time_budget_min,
     )  # fmt: skip
     config.validate()
@@ -394,14 +398,11 @@ def train(
     ckpt = Checkpointer(out / "checkpoints") if resume else None
     config_json = config.to_json()
     if resume:  # checked before anything compiles
-        if ckpt.latest_step() is None:
-            raise ValueError(f"--resume: no complete checkpoint under {out}")
-        # Only the run's length and how often it checkpoints may change; the rest must match
-        # what the checkpoint was.
-        diff = config_changes(ckpt.saved_config(), config_json, may_change=RESUME_MAY_CHANGE)
-        if diff:
+        try:
+            check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
+        except ValueError:
             ckpt.close()
-            raise ValueError(f"--resume with a different configuration (fields {diff})")
+            raise
     mr = multirun or make_multirun(config, skill, compiler_options)
     if config.skill is not None:  # which skill, for `report` (a path alone may move)
         config_json["skill_digest"] = skill_digest(config.skill)

@@ -52,14 +52,12 @@ class PipelineConfig:
 
     def validate(self) -> None:
         check_choice("robot", self.robot, envs_lib.ROBOTS)
-        bad = [t for t in self.tasks if t not in envs_lib.BENCHMARK_TASKS]
-        if bad or not self.tasks:
-            raise ValueError(
-                f"unknown task(s) {bad}; valid tasks: {list(envs_lib.BENCHMARK_TASKS)}"
-            )
-        bad = [m for m in self.methods if m not in downstream.METHODS]
-        if bad or not self.methods:
-            raise ValueError(f"unknown method(s) {bad}; valid methods: {list(downstream.METHODS)}")
+        for kind, given, valid in (("task", self.tasks, envs_lib.BENCHMARK_TASKS),
+                                   ("method", self.methods, downstream.METHODS)):  # fmt: skip
+            bad = [x for x in given if x not in valid]
+            if bad or not given:
+                what = f"unknown {kind}(s) {bad}" if bad else f"no {kind}s given"
+                raise ValueError(f"{what}; valid {kind}s: {list(valid)}")
         # Named here: the runs' own check would name their field, time_budget_min.
         check_time_budget(self, "train_time_budget_min", "--train-time-budget-min")
         self.pretrain_config()

@@ -26,7 +26,9 @@ def read_metrics(run_dir: str | Path) -> list[dict]:
     (a run killed mid-write can leave half a line)."""
     path = Path(run_dir) / "metrics.jsonl"
     if not path.is_file():
-        raise ValueError(f"no metrics.jsonl in {run_dir}: not a pre-training run directory")
+        raise ValueError(
+            f"no metrics.jsonl in {run_dir}: not a run directory (of hsdjax pretrain or train)"
+        )
     by_iter: dict[Any, dict] = {}
     for n, line in enumerate(path.read_text().splitlines()):
         line = line.strip()

@@ -656,7 +656,13 @@ def pretrain(
     of tracing them again.
     """
     from hsdjax.train import logging as run_logging
-    from hsdjax.train.checkpoint import Checkpointer, check_run_dir, config_changes, export_skill
+    from hsdjax.train.checkpoint import (
+        Checkpointer,
+        check_resume,
+        check_run_dir,
+        config_changes,
+        export_skill,
+    )
 
     if trainer is not None and (
         diff := config_changes(trainer.config.to_json(), config.to_json(), DRIVER_FIELDS)
@@ -669,14 +675,12 @@ def pretrain(
     # A new run's directory is made once the programs are built: a build that fails or is
     # interrupted leaves nothing behind that would block the same command run again.
     ckpt = Checkpointer(out / "checkpoints") if resume else None
-    if resume:
-        if ckpt.latest_step() is None:
-            raise ValueError(f"--resume: no complete checkpoint under {out}")
-        # Only the run's length and how often it checkpoints may change (extending a run).
-        diff = config_changes(ckpt.saved_config(), config.to_json(), may_change=RESUME_MAY_CHANGE)
-        if diff:
+    if resume:  # only the run's length and how often it checkpoints may change
+        try:
+            check_resume(ckpt, config.to_json(), RESUME_MAY_CHANGE, config.iterations)
+        except ValueError:
             ckpt.close()
-            raise ValueError(f"--resume with a different configuration (fields {diff})")
+            raise
     trainer = trainer or make_pretrain(config)
     if ckpt is None and out is not None:
         ckpt = Checkpointer(out / "checkpoints")
