@@ -171,6 +171,8 @@ def cmd_pipeline(args) -> int:
         overrides["seeds"] = args.seeds
     if args.train_time_budget_min is not None:
         overrides["train_time_budget_min"] = args.train_time_budget_min
+    if args.sd_star_spaces_per_stage is not None:
+        overrides["sd_star_spaces_per_stage"] = args.sd_star_spaces_per_stage
     if train := _name_values(args, "--train-override", args.train_override):
         base = dict(pipeline.preset(args.preset, robot=args.robot).train_overrides)
         overrides["train_overrides"] = tuple({**base, **train}.items())
@@ -356,6 +358,9 @@ def _add_pipeline(p: argparse.ArgumentParser) -> dict:
         default=None,
         help="wall-clock minutes per task and method (default: the preset's)",
     )
+    p.add_argument("--sd-star-spaces-per-stage", type=int, default=None,
+                   help="goal spaces per SD* program (0: all 31 in one; default: the "
+                   "preset's)")  # fmt: skip
     p.add_argument("--train-override", action="append", metavar="NAME=VALUE",
                    help="a field of every training run's config on top of the preset's, e.g. "
                    "buffer_size=300000 to fit SD*'s 93 runs (repeatable; `hsdjax train "

@@ -44,7 +44,13 @@ def test_train_finds_the_skill_inside_a_pretraining_run(tmp_path):
 
 def test_report_without_runs_fails_clearly(tmp_path):
     message = _exit_message(["report", str(tmp_path), "--out", str(tmp_path / "r")])
-    assert "no run directories" in message
+    assert "no run directories" in message and "pre-training" not in message
+    pretraining = tmp_path / "skills"  # what `hsdjax pretrain --out` leaves
+    pretraining.mkdir()
+    (pretraining / "config.json").write_text(json.dumps({"robot": "walker", "preset": "smoke"}))
+    (pretraining / "metrics.jsonl").write_text("")
+    message = _exit_message(["report", str(pretraining), "--out", str(tmp_path / "r")])
+    assert "report takes `hsdjax train` runs" in message
 
 
 def test_pipeline_presets_and_errors():
@@ -54,6 +60,23 @@ def test_pipeline_presets_and_errors():
     assert len(paper.tasks) == 7 and len(paper.methods) == 5
     assert paper.pretrain_config().preset == "paper"
     assert paper.train_config("stairs", "sd_star", "skills").run.preset == "paper"
+    # The paper's seeds, SD* in stages that together sweep every goal space once.
+    from hsdjax import goal_spaces as gs
+
+    for robot, seeds, stages in (("walker", 9, 4), ("humanoid", 3, 8)):
+        config = pipeline.preset("paper", robot=robot)
+        assert config.seeds == seeds
+        sd_star = {d.name: c for d, c in config.train_configs(Path("o")).items()
+                   if c.method == "sd_star" and c.run.task == "gaps"}  # fmt: skip
+        assert sorted(sd_star) == [f"gaps-sd_star-{i}of{stages}" for i in range(1, stages + 1)]
+        space = gs.walker_goal_space() if robot == "walker" else gs.humanoid_goal_space()
+        swept = [g for c in sd_star.values() for g in c.goal_spaces]
+        assert sorted(swept) == sorted(gs.subset_names(space))
+        assert max(len(c.runs()) for c in sd_star.values()) <= 72
+    whole = pipeline.preset("paper", sd_star_spaces_per_stage=0).train_configs(Path("o"))
+    assert len(whole[Path("o/gaps-sd_star")].runs()) == 31 * 9
+    with pytest.raises(ValueError, match="sd_star_spaces_per_stage=-1 must be"):
+        pipeline.preset("tiny", sd_star_spaces_per_stage=-1)
     with pytest.raises(ValueError, match="unknown pipeline preset 'huge'"):
         pipeline.preset("huge")
     with pytest.raises(ValueError, match=r"unknown task\(s\) \['ladder'\]"):

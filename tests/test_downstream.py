@@ -57,6 +57,9 @@ def _train(config, out, resume=False):
 
 def test_runs_and_goal_space_masks(skill_dir):
     make = lambda m, **kw: downstream.make_config(m, preset="smoke", skill=skill_dir, **kw)  # noqa: E731
+    # A pre-training run directory stands for the skill it exported into skill/, as in the CLI.
+    run_dir = skill_dir.parent
+    assert downstream.make_config("sd", preset="smoke", skill=run_dir).skill == str(skill_dir)
     hsd3 = make("hsd3", seeds=3)
     assert hsd3.runs() == [{"seed": s, "goal_space": None} for s in (0, 1, 2)]
     np.testing.assert_array_equal(hsd3.allowed(), np.ones((3, 31)))

@@ -2,20 +2,22 @@
 report (`hsdjax pipeline`).
 
     out/skills/            the pre-training run (metrics, checkpoints, skill/)
-    out/<task>-<method>/   one downstream run directory per task and method (all seeds)
+    out/<task>-<method>/   one downstream run directory per task and method (all seeds; SD*
+                           may be split into <task>-sd_star-<i>of<n>, a share of its goal spaces)
     out/report/            curves.png, table.md, summary.json (`hsdjax.train.report`)
 
-Presets (`PIPELINE_PRESETS`): "tiny" (the default: a 2-core CPU in about ten minutes, every stage
+Presets (`PIPELINE_PRESETS`): "tiny" (the default: 10-20 minutes on 2 CPU cores, every stage
 real and nothing learned), "gpu" (one GPU, about 65 minutes: the `fast` skill preset for 5
 minutes, then HSD-3 and SAC with the `parallel` preset on Hurdles, Stairs and PoleBalance, 3
 seeds, 10 minutes each) and "paper" (Table 3 skills, all five methods on all seven tasks, Table 5
-/ appendix E settings, 3 seeds). A stage whose outputs exist is skipped (its skill.json /
-final_evaluation.json, unless that run was stopped by `train_time_budget_min`) and one with a
-checkpoint resumes, so a stopped pipeline continues where it was; one stopped before its first
-checkpoint starts over. A stage to skip or continue must have been made with the settings asked
-for now (a finished one may differ only in its time budget and checkpoint interval, one to
-continue also in its length): otherwise the pipeline stops and names the fields, instead of
-reporting runs made with other settings.
+/ appendix E settings, the paper's 9 seeds for the Walker and 3 for the Humanoid, SD* in stages
+of a few goal spaces each: `sd_star_spaces_per_stage`). A stage whose outputs exist is skipped
+(its skill.json / final_evaluation.json, unless that run was stopped by
+`train_time_budget_min`) and one with a checkpoint resumes, so a stopped pipeline continues
+where it was; one stopped before its first checkpoint starts over. A stage to skip or continue
+must have been made with the settings asked for now (a finished one may differ only in its time
+budget and checkpoint interval, one to continue also in its length): otherwise the pipeline
+stops and names the fields, instead of reporting runs made with other settings.
 """
 
 from __future__ import annotations
@@ -26,9 +28,10 @@ import shutil
 from pathlib import Path
 
 from hsdjax import envs as envs_lib
+from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream
 from hsdjax.train.checkpoint import config_changes, has_checkpoint
-from hsdjax.train.config_checks import check_choice, check_time_budget
+from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
 from hsdjax.train.pretrain import RESUME_MAY_CHANGE as PRETRAIN_RESUME_MAY_CHANGE
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
 from hsdjax.train.pretrain import preset as pretrain_preset
@@ -49,6 +52,9 @@ class PipelineConfig:
     checkpoint_every: int = 0  # high-level iterations between checkpoints (0: only at the end)
     # Wall-clock minutes per task and method (`DownstreamConfig.time_budget_min`; 0: no limit).
     train_time_budget_min: float = 0.0
+    # Goal spaces per SD* program (0: all 31 in one). Every run owns its replay, so SD* over all
+    # 31 goal spaces is 31 x seeds runs; a share of them per stage keeps one stage on one card.
+    sd_star_spaces_per_stage: int = 0
 
     def validate(self) -> None:
         check_choice("robot", self.robot, envs_lib.ROBOTS)
@@ -60,16 +66,38 @@ class PipelineConfig:
                 raise ValueError(f"{what}; valid {kind}s: {list(valid)}")
         # Named here: the runs' own check would name their field, time_budget_min.
         check_time_budget(self, "train_time_budget_min", "--train-time-budget-min")
+        check_ints(self, ("sd_star_spaces_per_stage",), 0)
         self.pretrain_config()
+        self.train_configs(Path("<out>"))
+
+    def sd_star_groups(self) -> list[tuple[str, ...]]:
+        """The goal spaces of each SD* stage, in `goal_spaces.subset_names` order."""
+        space = {"walker": gs.walker_goal_space, "humanoid": gs.humanoid_goal_space}[self.robot]
+        names = gs.subset_names(space())
+        k = self.sd_star_spaces_per_stage or len(names)
+        return [tuple(names[i : i + k]) for i in range(0, len(names), k)]
+
+    def train_configs(self, out: Path) -> dict[Path, downstream.DownstreamConfig]:
+        """Every training stage by its run directory: out/<task>-<method>, SD* split into
+        out/<task>-sd_star-<i>of<n> when `sd_star_spaces_per_stage` splits it."""
+        skill = str(out / "skills" / "skill")
+        stages = {}
         for task in self.tasks:
             for method in self.methods:
-                self.train_config(task, method, skill="<skill>")
+                if method != "sd_star" or len(groups := self.sd_star_groups()) == 1:
+                    stages[out / f"{task}-{method}"] = self.train_config(task, method, skill)
+                    continue
+                for i, group in enumerate(groups, 1):
+                    stages[out / f"{task}-sd_star-{i}of{len(groups)}"] = self.train_config(
+                        task, method, skill, goal_spaces=group
+                    )
+        return stages
 
     def pretrain_config(self) -> SkillPretrainConfig:
         return pretrain_preset(self.robot, self.pretrain_preset, **dict(self.pretrain_overrides))
 
     def train_config(
-        self, task: str, method: str, skill: str | None
+        self, task: str, method: str, skill: str | None, goal_spaces: tuple[str, ...] = ()
     ) -> downstream.DownstreamConfig:
         overrides = dict(self.train_overrides)
         if method == "sac":  # HSD-3's fields that flat SAC does not have are dropped for it
@@ -79,13 +107,14 @@ class PipelineConfig:
             overrides = {k: v for k, v in overrides.items() if k in valid}
         return downstream.make_config(
             method, robot=self.robot, task=task, preset=self.train_preset, seeds=self.seeds,
-            skill=None if method == "sac" else skill, checkpoint_every=self.checkpoint_every,
+            skill=None if method == "sac" else skill, goal_spaces=goal_spaces,
+            checkpoint_every=self.checkpoint_every,
             time_budget_min=self.train_time_budget_min, **overrides,
         )  # fmt: skip
 
 
 def _tiny(robot: str) -> PipelineConfig:
-    # Compilation is most of a CPU's ten minutes (about a minute per program family): two tasks,
+    # Compilation is most of a CPU's 10-20 minutes (minutes per program family): two tasks,
     # two methods, each run a few hundred steps.
     return PipelineConfig(
         robot=robot, preset="tiny",
@@ -108,6 +137,9 @@ PIPELINE_PRESETS = {
         seeds=3,
         train_time_budget_min=10.0,
     ),
+    # The paper's seeds: 9 for the Walker (Table 6), 3 for the Humanoid (appendix F's text).
+    # SD* in stages of 8 goal spaces (Walker: 72 runs, ~40 GB of replay at 0.56 GB per run) or
+    # 4 (Humanoid: 12 runs of 2M transitions, ~31 GB), so that one stage fits an 80 GB card.
     "paper": lambda robot: PipelineConfig(
         robot=robot,
         preset="paper",
@@ -115,8 +147,9 @@ PIPELINE_PRESETS = {
         train_preset="paper",
         tasks=envs_lib.BENCHMARK_TASKS,
         methods=downstream.METHODS,
-        seeds=3,
+        seeds=9 if robot == "walker" else 3,
         checkpoint_every=10_000,
+        sd_star_spaces_per_stage=8 if robot == "walker" else 4,
     ),
 }
 
@@ -174,11 +207,7 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
     skills = out / "skills"
     pretrain_config = config.pretrain_config()
     skills_done = (skills / "skill" / "skill.json").exists()
-    train_configs = {
-        out / f"{task}-{method}": config.train_config(task, method, str(skills / "skill"))
-        for task in config.tasks
-        for method in config.methods
-    }
+    train_configs = config.train_configs(out)
     finished = {run_dir: _finished(run_dir) for run_dir in train_configs}
     # Every stage is compared before anything runs.
     _check_stage(skills, pretrain_config.to_json(), skills_done, PRETRAIN_RESUME_MAY_CHANGE)

@@ -383,9 +383,19 @@ def report(
         raise ValueError(f"no such file or directory: {missing}")
     runs = [r for d in find_runs(paths) if (r := _read_run(d, metric)) is not None]
     if not runs:
+        pretraining = any(
+            (cfg.parent / "metrics.jsonl").is_file() and not _is_task_run(cfg)
+            for p in paths
+            for cfg in Path(p).rglob("config.json")
+        )
+        hint = (
+            " (pre-training runs have none: report takes `hsdjax train` runs)"
+            if pretraining
+            else ""
+        )
         raise ValueError(
             f"no run directories (config.json + evaluations.jsonl with evaluations) "
-            f"at or below {[str(p) for p in paths]}"
+            f"at or below {[str(p) for p in paths]}{hint}"
         )
     # SD*'s goal spaces are separate groups until the best one is picked
     segs: dict[tuple, list[tuple]] = {}
