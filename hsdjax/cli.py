@@ -363,8 +363,8 @@ def _add_pipeline(p: argparse.ArgumentParser) -> dict:
                    "preset's)")  # fmt: skip
     p.add_argument("--train-override", action="append", metavar="NAME=VALUE",
                    help="a field of every training run's config on top of the preset's, e.g. "
-                   "buffer_size=300000 to fit SD*'s 93 runs (repeatable; `hsdjax train "
-                   "--help` lists the fields)")  # fmt: skip
+                   "buffer_size=300000 or storage_dtype=bfloat16 to hold more runs per card "
+                   "(repeatable; `hsdjax train --help` lists the fields)")  # fmt: skip
     return {}
 
 
