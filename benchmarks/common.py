@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import json
-import platform
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
@@ -15,30 +13,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def device_facts() -> dict:
-    dev = jax.devices()[0]
-    facts = {
-        "platform": dev.platform,
-        "device_kind": dev.device_kind,
-        "device_count": jax.device_count(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-    }
-    import flax
-    import mujoco
+    """The card, library versions and code commit (`hsdjax.train.logging.machine_facts`)."""
+    from hsdjax.train.logging import machine_facts
 
-    facts["mujoco"] = mujoco.__version__
-    facts["flax"] = flax.__version__
-    if dev.platform == "gpu":
-        try:
-            out = subprocess.run(
-                ["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
-                 "--format=csv,noheader"],
-                capture_output=True, text=True, timeout=10,
-            )  # fmt: skip
-            facts["nvidia_smi"] = out.stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            pass
-    return facts
+    return machine_facts()
 
 
 def time_compiled(fn, args, repeats: int = 3) -> tuple[float, float, object]:

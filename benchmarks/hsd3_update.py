@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import device_facts, write_rows  # noqa: E402
+from common import device_facts, time_runs, write_rows  # noqa: E402
 
 from hsdjax.agents import hsd3  # noqa: E402
 from hsdjax.goal_spaces import walker_goal_space  # noqa: E402
@@ -47,8 +47,9 @@ OBS_SIZE = 62  # Walker Hurdles: 59 proprioceptive + 3 task features
 class DirectHSD3(hsd3.HSD3):
     """HSD-3 with the all-goal-spaces critic pass run as the critic module on explicit inputs."""
 
-    def _all_subsets(self, policy_params, critic_params, obs, key, state):
+    def _all_subsets(self, policy_params, critic_params, obs, key, state, subset):
         logits = self.task_logits(policy_params, obs, state.allowed, state.uniform)
+        logits = self._loss_logits(logits, subset, state)
         mean, log_std = self.subgoal_policy.apply(policy_params["subgoal"], obs)
         goals, log_prob_c = hsd3.sample_subgoals(key, mean, log_std, self.masks)
         n = self.num_subsets
@@ -113,13 +114,7 @@ def bench(variant: str, matmul_dtype, batch: int, updates: int, repeats: int, se
     t0 = time.perf_counter()
     compiled = jax.jit(scan_update).lower(state, batches, key).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(state, batches, key))
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(state, batches, key))
-        runs.append(time.perf_counter() - t0)
-    run_s = sorted(runs)[len(runs) // 2]
+    run_s, _ = time_runs(compiled, (state, batches, key), repeats)  # the median
     # XLA counts a scan's body once, whatever its length: count one update (of one run) instead.
     if seeds > 1:
         state, batches, key = jax.tree.map(lambda x: x[0], (state, batches, key))

@@ -30,6 +30,7 @@ import argparse
 import copy
 import fcntl
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -97,6 +98,12 @@ def compiled_rollout(env, n: int, steps: int):
     return compiled, args, time.perf_counter() - t0
 
 
+def barrier_name(robot: str, task: str, n: int) -> str:
+    """One worker's file in the barrier directory: its task with the uncapped suffix kept (a
+    capped and an uncapped worker of one task are two workers) and made a plain file name."""
+    return f"{robot}-{task}-{n}".replace("/", "_")
+
+
 def wait_for_all(barrier: str, me: str, count: int, timeout_s: float = 900.0) -> None:
     """Marks this worker compiled and waits until `count` workers are."""
     Path(barrier, me).touch()
@@ -107,13 +114,14 @@ def wait_for_all(barrier: str, me: str, count: int, timeout_s: float = 900.0) ->
 
 def bench(robot: str, task: str, n: int, steps: int, repeats: int, lock: str | None = None,
           barrier: tuple[str, int] | None = None):  # fmt: skip
+    me = barrier_name(robot, task, n)
     capped = not task.endswith(UNCAPPED)
     task = task.removesuffix(UNCAPPED)
     env = envs.make(robot, task)
     env = env if capped else without_cap(env)
     compiled, args, compile_s = compiled_rollout(env, n, steps)
     if barrier is not None:
-        wait_for_all(barrier[0], f"{robot}-{task}-{n}", barrier[1])
+        wait_for_all(barrier[0], me, barrier[1])
     with open(lock or "/dev/null", "a") as f:
         if lock:
             fcntl.flock(f, fcntl.LOCK_EX)  # our turn on the card
@@ -136,7 +144,7 @@ def worker(spec: str, steps: int, repeats: int, lock: str, barrier: str, count: 
     try:
         row = bench(robot, task, int(n), steps, repeats, lock, (barrier, count))
     finally:
-        Path(barrier, f"{robot}-{task}-{n}").touch()  # a failed worker must not block the rest
+        Path(barrier, barrier_name(robot, task, int(n))).touch()  # a failed worker blocks none
     print(json.dumps(row), flush=True)
 
 
@@ -190,6 +198,7 @@ def main(argv=None) -> None:
         round_dir = Path(barrier, str(k))
         round_dir.mkdir()
         jobs += [(spec, str(round_dir), len(batch)) for spec in batch]
+    path = None
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         for row in pool.map(measure, jobs):
             if row is None:
@@ -205,7 +214,9 @@ def main(argv=None) -> None:
             print(f"{row['robot']:9s} {name:23s} {row['envs']:6d} envs "
                   f"{row['steps_per_s']:>11,.0f}/s ({share} of floor-only)  "
                   f"compile {row['compile_s']:.0f} s", flush=True)  # fmt: skip
-    print("wrote", path)
+    shutil.rmtree(barrier, ignore_errors=True)
+    Path(lock).unlink(missing_ok=True)
+    print("wrote", path if path else "nothing: every row failed")
 
 
 if __name__ == "__main__":

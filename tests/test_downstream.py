@@ -174,6 +174,7 @@ def test_sd_star_runs_each_goal_space_alone(sd_star):
         assert np.all(rows["action_goal"][r, : size[r]][:, mask == 0] == 0)
     final = json.loads((out / "final_evaluation.json").read_text())
     assert final["method"] == "sd_star" and len(final["return_mean"]) == 2
+    assert final["machine"]["device_kind"] == jax.devices()[0].device_kind  # the card it ran on
     first = [[1, 1], [NAMES.index("height+pitch")] * 2]
     assert np.all(np.asarray(final["first_goal_space"]) == first)
     for leaf in jax.tree.leaves(result.state.agent):

@@ -108,6 +108,7 @@ def test_smoke_run_outputs(smoke):
         assert all(0.0 <= v <= 1.0 for v in final[key]), final[key]
     assert all(math.isfinite(v) and v >= 0 for v in final["final_distance"])
     np.testing.assert_allclose(final["success"], result.evaluation["success"])
+    assert final["machine"]["platform"] == "cpu" and final["machine"]["jax"] == jax.__version__
 
     ckpt = Checkpointer(out / "checkpoints")
     assert ckpt.latest_step() == 6

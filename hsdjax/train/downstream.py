@@ -23,7 +23,8 @@ Outputs in `out_dir`:
                         (appendix E: 50 deterministic episodes on the same fixed seeds every time)
     checkpoints/        orbax checkpoints of the whole state (`--resume` continues from the last)
     final_evaluation.json   the last evaluation; `stopped_by_time_budget` if `time_budget_min` ended
-                        the run before `run.iterations` (`--resume` continues it)
+                        the run before `run.iterations` (`--resume` continues it); `machine`:
+                        the card, library versions and code commit it ran on
 Non-finite parameters are never checkpointed or evaluated: after every chunk the driver checks
 each run's parameters, and a run that diverged stops the job with an error naming its seed.
 """
@@ -482,7 +483,8 @@ def train(
     wall = time.perf_counter() - t_start
     if out is not None and last_eval is not None:
         final = {**config_json, **evaluations[-1], "eval_seed": EVAL_SEED, "wall_clock_s": wall,
-                 "stopped_by_time_budget": it < run_cfg.iterations}  # fmt: skip
+                 "stopped_by_time_budget": it < run_cfg.iterations,
+                 "machine": run_logging.machine_facts()}  # fmt: skip
         (out / "final_evaluation.json").write_text(json.dumps(final, indent=1))
     return DownstreamResult(config, state, last_eval, evaluations, out, wall, mr)
 

@@ -67,6 +67,48 @@ def _si(x: float) -> str:
     return f"{x:.3g}"
 
 
+def machine_facts() -> dict:
+    """Where a result was measured: the accelerator, the library versions and, in a git
+    checkout, the commit of this code (with "+dirty" for uncommitted changes). Written beside
+    every final evaluation and benchmark row, so that a number names its card and code."""
+    import platform
+    import subprocess
+
+    import flax
+    import jax
+    import mujoco
+
+    dev = jax.devices()[0]
+    facts = {
+        "platform": dev.platform, "device_kind": dev.device_kind,
+        "device_count": jax.device_count(), "python": platform.python_version(),
+        "jax": jax.__version__, "mujoco": mujoco.__version__, "flax": flax.__version__,
+    }  # fmt: skip
+    here = Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True,
+                                 timeout=10)  # fmt: skip
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    if commit := git("rev-parse", "HEAD"):
+        facts["commit"] = commit + ("+dirty" if git("status", "--porcelain", "--", ".") else "")
+    if dev.platform == "gpu":
+        try:
+            out = subprocess.run(
+                ["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
+                 "--format=csv,noheader"],
+                capture_output=True, text=True, timeout=10,
+            )  # fmt: skip
+            facts["nvidia_smi"] = out.stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return facts
+
+
 def drop_records_after(path: str | Path, iteration: int) -> None:
     """Rewrites a JSONL log without its records past `iteration` (and a half-written last line):
     a run resumed from a checkpoint repeats the iterations it logged after that checkpoint, which

@@ -747,6 +747,7 @@ def pretrain(
                     "controllability": np.asarray(last_ctrl).tolist(),
                     "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
                     "stopped_by_time_budget": it < config.iterations,
+                    "machine": run_logging.machine_facts(),
                 }, indent=1))  # fmt: skip
         finally:
             logger.close()
