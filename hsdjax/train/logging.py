@@ -94,8 +94,11 @@ def machine_facts() -> dict:
             return None
         return out.stdout.strip() if out.returncode == 0 else None
 
-    if commit := git("rev-parse", "HEAD"):
-        facts["commit"] = commit + ("+dirty" if git("status", "--porcelain", "--", ".") else "")
+    # Only this repository's commit: an installed copy may sit inside another project's checkout.
+    top = git("rev-parse", "--show-toplevel")
+    if top and Path(top).resolve() == here.parents[1] and (commit := git("rev-parse", "HEAD")):
+        dirty = git("status", "--porcelain", "--untracked-files=no")  # a tracked file changed
+        facts["commit"] = commit + ("+dirty" if dirty else "")
     if dev.platform == "gpu":
         try:
             out = subprocess.run(
