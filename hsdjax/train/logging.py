@@ -86,29 +86,24 @@ def machine_facts() -> dict:
     }  # fmt: skip
     here = Path(__file__).resolve().parent
 
-    def git(*args: str) -> str | None:
+    def output(*cmd: str) -> str | None:  # a command's stdout, None where it fails
         try:
-            out = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True,
-                                 timeout=10)  # fmt: skip
+            out = subprocess.run(cmd, cwd=here, capture_output=True, text=True, timeout=10)
         except (OSError, subprocess.SubprocessError):
             return None
         return out.stdout.strip() if out.returncode == 0 else None
 
     # Only this repository's commit: an installed copy may sit inside another project's checkout.
-    top = git("rev-parse", "--show-toplevel")
-    if top and Path(top).resolve() == here.parents[1] and (commit := git("rev-parse", "HEAD")):
-        dirty = git("status", "--porcelain", "--untracked-files=no")  # a tracked file changed
-        facts["commit"] = commit + ("+dirty" if dirty else "")
+    top = output("git", "rev-parse", "--show-toplevel")
+    if top and Path(top).resolve() == here.parents[1]:
+        commit = output("git", "rev-parse", "HEAD")
+        dirty = output("git", "status", "--porcelain", "--untracked-files=no")  # tracked changes
+        facts["commit"] = f"{commit}+dirty" if dirty else commit
     if dev.platform == "gpu":
-        try:
-            out = subprocess.run(
-                ["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
-                 "--format=csv,noheader"],
-                capture_output=True, text=True, timeout=10,
-            )  # fmt: skip
-            facts["nvidia_smi"] = out.stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            pass
+        smi = output("nvidia-smi", "--query-gpu=name,driver_version,memory.total",
+                     "--format=csv,noheader")  # fmt: skip
+        if smi is not None:
+            facts["nvidia_smi"] = smi
     return facts
 
 
