@@ -12,7 +12,11 @@ sizes="1024 4096 16384"; [ "$quick" = quick ] && sizes="4096 16384"
 run() { echo "== $*"; python3 "$@" --out "$out" 2>&1; }
 run benchmarks/env_throughput.py --robots walker --envs $sizes --name env_throughput_walker_gpu
 run benchmarks/env_throughput.py --robots humanoid --envs $sizes --name env_throughput_humanoid_gpu
-run benchmarks/task_throughput.py --envs 4096 --jobs 16 --name task_throughput_gpu  # one barrier round
+# One robot per command, 8 programs compiling at once (16 at once did not finish in 200 s).
+for robot in walker humanoid; do
+  run benchmarks/task_throughput.py --robots "$robot" --envs 4096 --jobs 8 \
+    --name "task_throughput_${robot}_gpu"
+done
 run benchmarks/goal_wall_ball.py --name goal_wall_ball_gpu
 run benchmarks/pretrain_throughput.py --runs walker:paper_parallel walker:fast \
   walker:paper_parallel:bfloat16 humanoid:paper_parallel --name pretrain_throughput_gpu

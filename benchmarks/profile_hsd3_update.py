@@ -63,7 +63,7 @@ def device_events(trace: dict) -> tuple[list[dict], bool]:
     return (on_device, True) if on_device else (complete, False)
 
 
-def summarize(events: list[dict], calls: int, top: int) -> tuple[list[dict], dict, float]:
+def summarize(events: list[dict], calls: int, top: int) -> tuple[list[dict], dict, float, float]:
     by_kernel: dict[tuple[str, str], list[float]] = collections.defaultdict(list)
     for e in events:
         args = e.get("args", {})
@@ -101,12 +101,12 @@ def main(argv=None) -> None:
     dtype = None if args.matmul_dtype == "float32" else jnp.bfloat16
     compiled, inputs = build(args.variant, dtype, args.batch, args.updates, args.seeds)
     jax.block_until_ready(compiled(*inputs))
-    t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as log_dir:
         with jax.profiler.trace(log_dir):
+            t0 = time.perf_counter()  # inside the trace: not the profiler's start-up
             for _ in range(args.calls):
                 jax.block_until_ready(compiled(*inputs))
-        wall_s = (time.perf_counter() - t0) / args.calls
+            wall_s = (time.perf_counter() - t0) / args.calls
         found = sorted(Path(log_dir).glob("plugins/profile/*/*.trace.json.gz"))
         if not found:
             raise SystemExit(f"jax.profiler wrote no trace.json.gz under {log_dir}")
