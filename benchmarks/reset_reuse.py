@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
 
 from hsdjax import envs  # noqa: E402
-from hsdjax.envs.core import refresh_initial_states  # noqa: E402
+from hsdjax.envs.core import refresh_due, refresh_initial_states  # noqa: E402
 
 
 def count_reuse(robot: str, n: int, steps: int, period: int, fixed_divisor: int | None) -> dict:
@@ -35,7 +35,7 @@ def count_reuse(robot: str, n: int, steps: int, period: int, fixed_divisor: int 
 
     def refresh(states, key, t):
         if fixed_divisor is None:  # the trainers' schedule
-            due = (t % period == period - 1) | (jnp.sum(states.init_used) >= count)
+            due = refresh_due(states, t, period, count)
             return envs.maybe_refresh_initial_states(env, states, key, t, period, count), due
         due = t % period == period - 1
         return jax.lax.cond(

@@ -188,7 +188,7 @@ def maybe_refresh_initial_states(
     refresh at every step; with it, the refresh is computed when any run is due and kept only by
     the runs that are, so each run's result is the one it would get alone.
     """
-    due = (t % period == period - 1) | (jnp.sum(states.init_used) >= count)
+    due = refresh_due(states, t, period, count)
 
     def refresh(s: State) -> State:
         fresh = refresh_initial_states(env, s, key, count)
@@ -196,7 +196,11 @@ def maybe_refresh_initial_states(
             return fresh
         return jax.tree.map(lambda new, old: jnp.where(due, new, old), fresh, s)
 
-    if axis_name is not None:
-        due_somewhere = jax.lax.psum(due.astype(jnp.int32), axis_name) > 0
-        return jax.lax.cond(due_somewhere, refresh, lambda s: s, states)
-    return jax.lax.cond(due, refresh, lambda s: s, states)
+    run = due if axis_name is None else jax.lax.psum(due.astype(jnp.int32), axis_name) > 0
+    return jax.lax.cond(run, refresh, lambda s: s, states)
+
+
+def refresh_due(states: State, t: jax.Array, period: int, count: int) -> jax.Array:
+    """Whether `maybe_refresh_initial_states` refreshes at step `t`: the period's last step, or
+    `count` caches consumed."""
+    return (t % period == period - 1) | (jnp.sum(states.init_used) >= count)

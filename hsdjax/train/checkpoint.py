@@ -202,21 +202,21 @@ class Checkpointer:
         """The config JSON of the latest complete checkpoint whose config can be read: a damaged
         latest step falls back to the one before, as `restore` does."""
         steps = self._require_steps()
-        for i, step in enumerate(steps):
+        for step, previous in zip(steps[:-1], steps[1:], strict=True):
             try:
                 return self._read_json(step, "config")
             except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
-                if i + 1 == len(steps):
-                    raise ValueError(
-                        f"no readable checkpoint config in {self.directory} "
-                        f"({type(e).__name__}: {e})"
-                    ) from e
                 warnings.warn(
                     f"could not read the config of checkpoint step {step} "
-                    f"({type(e).__name__}: {e}); falling back to step {steps[i + 1]}",
+                    f"({type(e).__name__}: {e}); falling back to step {previous}",
                     stacklevel=2,
                 )
-        raise AssertionError("unreachable")  # _require_steps returns at least one step
+        try:
+            return self._read_json(steps[-1], "config")
+        except Exception as e:  # noqa: BLE001 - the oldest step too: nothing to resume from
+            raise ValueError(
+                f"no readable checkpoint config in {self.directory} ({type(e).__name__}: {e})"
+            ) from e
 
     def restore(self, template: Any) -> Any:
         """The latest checkpoint, in the structure, dtypes and shardings of `template`.
@@ -410,18 +410,22 @@ def check_resume(
 ) -> None:
     """Refuses, before anything compiles, a --resume with no checkpoint, with a configuration
     other than the checkpoint's (but for `may_change`), or with fewer `iterations` than the
-    checkpoint already has (it would train nothing and rewrite config.json to say less)."""
+    checkpoint already has (it would train nothing and rewrite config.json to say less); `ckpt`
+    is closed when it refuses."""
     step = ckpt.latest_step()
+    problem = None
     if step is None:
-        raise ValueError(f"--resume: no complete checkpoint under {ckpt.directory.parent}")
-    diff = config_changes(ckpt.saved_config(), config_json, may_change)
-    if diff:
-        raise ValueError(f"--resume with a different configuration (fields {diff})")
-    if step > iterations:
-        raise ValueError(
+        problem = f"--resume: no complete checkpoint under {ckpt.directory.parent}"
+    elif diff := config_changes(ckpt.saved_config(), config_json, may_change):
+        problem = f"--resume with a different configuration (fields {diff})"
+    elif step > iterations:
+        problem = (
             f"--resume: {ckpt.directory.parent} is already at iteration {step}, past "
             f"--iterations {iterations}: nothing to train (a larger --iterations continues it)"
         )
+    if problem is not None:
+        ckpt.close()
+        raise ValueError(problem)
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

@@ -399,11 +399,7 @@ def train(
     ckpt = Checkpointer(out / "checkpoints") if resume else None
     config_json = config.to_json()
     if resume:  # checked before anything compiles
-        try:
-            check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
-        except ValueError:
-            ckpt.close()
-            raise
+        check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
     mr = multirun or make_multirun(config, skill, compiler_options)
     if config.skill is not None:  # which skill, for `report` (a path alone may move)
         config_json["skill_digest"] = skill_digest(config.skill)

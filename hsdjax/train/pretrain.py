@@ -676,11 +676,7 @@ def pretrain(
     # interrupted leaves nothing behind that would block the same command run again.
     ckpt = Checkpointer(out / "checkpoints") if resume else None
     if resume:  # only the run's length and how often it checkpoints may change
-        try:
-            check_resume(ckpt, config.to_json(), RESUME_MAY_CHANGE, config.iterations)
-        except ValueError:
-            ckpt.close()
-            raise
+        check_resume(ckpt, config.to_json(), RESUME_MAY_CHANGE, config.iterations)
     trainer = trainer or make_pretrain(config)
     if ckpt is None and out is not None:
         ckpt = Checkpointer(out / "checkpoints")
