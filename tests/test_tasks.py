@@ -415,6 +415,31 @@ def test_goal_wall_hits(robot):
         assert r[hit, row] == expected and r[:, row].sum() == expected, (row, r[:, row])
 
 
+@pytest.mark.parametrize("robot", robots("goal_wall"))
+def test_goal_wall_scores_where_the_ball_first_touches(robot):
+    """Published: the ball's (y, z) at its first wall contact decides. Row 0 touches 5 cm above
+    the target and slides down into it within the control step: no score. Row 1 touches inside
+    and slides up out of it: a score."""
+    s = Script(robot, "goal_wall")
+    env = s.env
+    a, d = env.ball_qpos, env.ball_dof
+    base = np.array(env.mj_model.body_pos[env.ball_body]) if robot == "walker" else 0.0
+    r = float(env.mj_model.geom_size[env.ball_geom][0])
+    for row, z, vz in ((0, 1.45, -6.0), (1, 1.35, 6.0)):
+        target = np.array([env.wall_x - r + 0.005, 0.0, z]) - base  # 5 mm into the wall
+        vertical = 1 if robot == "walker" else 2
+        s.qpos(row, a, target[0])
+        s.qpos(row, a + vertical, target[2])
+        if robot == "humanoid":
+            s.qpos(row, a + 1, target[1])
+        s.qvel(row, d, 0.5)  # pressed against the wall while sliding along it
+        s.qvel(row, d + vertical, vz)
+    _, _, traj = s.run()
+    ended, reward = traj["info"]["task_ended"], traj["reward"]
+    assert ended[0, 0] == 1.0 and ended[0, 1] == 1.0  # both hit in the first control step
+    assert reward[0, 0] == 0.0 and reward[0, 1] == 1.0, reward[0, :2]
+
+
 def _roll_ball(m, env, steps=150):
     """The ball's (qpos, qvel) over `steps` physics steps after starting on the floor at 2 m/s
     away from the robot, sliding (no spin)."""

@@ -28,9 +28,16 @@ import numpy as np
 from hsdjax._mjx import mjx, support
 
 # A substep monitor reads the data after every physics substep and returns a pytree of booleans;
-# the control step returns their logical OR over the substeps (contact events such as Gaps' lava
-# must be caught at every substep, not only at the end of the control step).
+# the control step folds them over the substeps, by default with a logical OR (contact events
+# such as Gaps' lava must be caught at every substep, not only at the end of the control step).
+# A task whose event is what held at the first substep of something (GoalWall: where the ball
+# was when it first touched the wall) passes its own fold, `combine(seen, new) -> seen`.
 SubstepMonitor = Callable[[mjx.Model, mjx.Data], Any]
+CombineEvents = Callable[[Any, Any], Any]
+
+
+def any_substep(seen: Any, new: Any) -> Any:
+    return jax.tree.map(jnp.logical_or, seen, new)
 
 
 def control_step(
@@ -39,14 +46,16 @@ def control_step(
     ctrl: jax.Array,
     substeps: int,
     monitor: SubstepMonitor | None = None,
+    combine: CombineEvents = any_substep,
 ) -> tuple[mjx.Data, Any]:
     """One control step: `substeps` physics steps with a constant control, then `cfrc_ext`.
 
-    Returns the data and the OR of `monitor` over the substeps (None without a monitor). The
+    Returns the data and `monitor` folded over the substeps by `combine` (None without a
+    monitor; all False before the first substep). The
     data holds `cfrc_ext` of the last substep's contacts, as after MuJoCo's
     `mj_rnePostConstraint`, and body poses of the new `qpos`, as after `mj_kinematics`.
     """
-    data, seen = physics_substeps(model, data, ctrl, substeps, monitor)
+    data, seen = physics_substeps(model, data, ctrl, substeps, monitor, combine)
     # cfrc_ext reads the last substep's contacts and subtree centres, which kinematics keeps.
     return mjx.kinematics(model, with_contact_forces(model, data)), seen
 
@@ -66,6 +75,7 @@ def physics_substeps(
     ctrl: jax.Array,
     substeps: int,
     monitor: SubstepMonitor | None = None,
+    combine: CombineEvents = any_substep,
 ) -> tuple[mjx.Data, Any]:
     """Raw MJX physics: `substeps` calls of `mjx.step` with a constant control."""
     data = data.replace(ctrl=ctrl)
@@ -77,7 +87,7 @@ def physics_substeps(
     def body(carry, _):
         d, seen = carry
         d = mjx.step(model, d)
-        seen = jax.tree.map(jnp.logical_or, seen, monitor(model, d))
+        seen = combine(seen, monitor(model, d))
         return (d, seen), None
 
     seen0 = jax.tree.map(

@@ -98,7 +98,8 @@ class TaskEnv(RobotEnv):
       outcome(data, course, events, features): (task reward, ended, failed) of a step beyond
         the obstacle count: the task ends the episode (terminal), failing it like a fall
         (reward -1) if `failed` (default: nothing).
-      monitor(model, data): booleans OR-ed over physics substeps (default none).
+      monitor(model, data): booleans folded over the physics substeps (default none) by
+        combine_events(seen, new) (default: OR).
       surface_height(course, x): ground height under x (Stairs; default 0).
     """
 
@@ -235,6 +236,7 @@ class TaskEnv(RobotEnv):
         return jnp.zeros((), jnp.float32), no, no
 
     monitor = None
+    combine_events = staticmethod(physics.any_substep)
 
     def surface_height(self, course: Any, x: jax.Array) -> jax.Array:
         return jnp.zeros((), jnp.float32)
@@ -312,7 +314,8 @@ class TaskEnv(RobotEnv):
 
         model = self.arrange(self.model, course, self.torso_x(state.data),
                              self.robot_extent(state.data))  # fmt: skip
-        data, events = physics.control_step(model, state.data, action, self.substeps, self.monitor)
+        data, events = physics.control_step(model, state.data, action, self.substeps,
+                                            self.monitor, self.combine_events)  # fmt: skip
         features = self.goal_features(data, course)
         physics_ok, fallen = self.is_valid(data, features)
         invalid = fallen | ~physics_ok

@@ -5,8 +5,8 @@ wall stands 4 m behind the ball with a circular target of 0.8 m diameter centred
 ground. The Walker's ball moves in the sagittal plane only (slides along x and z, hinge about
 y); the Humanoid's is free. At reset the ball's position gets N(0, 0.01) noise and its rotation
 N(0, 0.1). The episode ends when the ball first touches the wall (checked at every physics
-substep): reward 1 if the ball's centre is then within 0.4 m of the target's centre, else 0.
-No reward if the torso is past the line 2.5 m before the wall.
+substep): reward 1 if the ball's centre is at that substep within 0.4 m of the target's centre,
+else 0. No reward if the torso is past the line 2.5 m before the wall.
 
 The wall collides with the ball only (the robot cannot score once past the line, and robot-wall
 contacts would add one contact pair per robot geom). S^+ = [ball x - torso x, (Humanoid: ball y
@@ -166,6 +166,13 @@ class GoalWall(TaskEnv):
             return {"hit": hit, "in_target": hit & inside}
 
         return wall_hit
+
+    @staticmethod
+    def combine_events(seen, new):
+        # Where the ball was at its first wall contact decides, as published: a ball that
+        # touches outside the target and slides into it later in the same step does not score.
+        in_target = jnp.where(seen["hit"], seen["in_target"], new["in_target"])
+        return {"hit": seen["hit"] | new["hit"], "in_target": in_target}
 
     def outcome(self, data, course, events, features):
         scored = events["in_target"] & (self.torso_x(data) <= self.line_x)
