@@ -152,10 +152,12 @@ def test_skill_observation_matches_pretraining_layout():
 
 
 @pytest.mark.parametrize(
-    ("robot", "updates_per_sample", "batch", "buffer", "samples"),
-    [("walker", 1.0, 256, 10**6, 5 * 10**6), ("humanoid", 0.1, 512, 2 * 10**6, 5 * 10**7)],
-)
-def test_parallel_presets_keep_table_5_per_robot(robot, updates_per_sample, batch, buffer, samples):
+    ("robot", "updates_per_sample", "batch", "buffer", "samples", "warmup"),
+    [("walker", 1.0, 256, 10**6, 5 * 10**6, 10**3),
+     ("humanoid", 0.1, 512, 2 * 10**6, 5 * 10**7, 10**4)],
+)  # fmt: skip
+def test_parallel_presets_keep_table_5_per_robot(robot, updates_per_sample, batch, buffer, samples,
+                                                 warmup):  # fmt: skip
     # Table 5: Walker 50 updates per 50 samples, Humanoid 50 per 500; the GPU presets of HSD-3 and
     # flat SAC change only how the samples are collected (64 environments).
     from hsdjax.train.flat_sac import preset as sac_preset
@@ -165,7 +167,7 @@ def test_parallel_presets_keep_table_5_per_robot(robot, updates_per_sample, batc
         assert c.num_envs == 64
         ratio = c.updates_per_iter / c.samples_per_iter
         assert ratio == pytest.approx(updates_per_sample, rel=0.03), (make, ratio)
-        assert (c.batch_size, c.buffer_size) == (batch, buffer)
+        assert (c.batch_size, c.buffer_size, c.warmup_samples) == (batch, buffer, warmup)
         assert c.total_samples == pytest.approx(samples, rel=0.01)
 
 

@@ -187,12 +187,12 @@ def _preset(name: str, robot: str, task: str) -> FlatSACConfig:
         )  # fmt: skip
     if name == "parallel":
         # GPU: 64 environments per iteration with the published updates-per-sample ratio
-        # (Walker 1, Humanoid 0.1) and batch sizes, about the paper preset's samples; the
-        # published learning rates (the defaults).
+        # (Walker 1, Humanoid 0.1) and batch sizes, about the paper preset's samples and its
+        # warm-up (Walker 10^3, Humanoid 10^4); the published learning rates (the defaults).
         if walker:
             return FlatSACConfig(
                 **base, num_envs=64, steps_per_iter=1, updates_per_iter=64, batch_size=256,
-                iterations=78_125, warmup_samples=10_000, buffer_size=1_000_000,
+                iterations=78_125, warmup_samples=1_000, buffer_size=1_000_000,
                 chunk_iterations=250, eval_every=1500,
             )  # fmt: skip
         return FlatSACConfig(

@@ -227,12 +227,13 @@ def _preset(name: str, robot: str, task: str) -> HSD3TrainConfig:
         )  # fmt: skip
     if name == "parallel":
         # GPU: 64 environments per iteration with Table 5's updates-per-sample ratio (Walker 1,
-        # Humanoid 0.1), batch size and replay, about the paper preset's samples (as flat SAC's
-        # `parallel`); the published learning rates (the defaults).
+        # Humanoid 0.1), batch size, replay and warm-up (Walker 10^3, Humanoid 10^4), about the
+        # paper preset's samples (as flat SAC's `parallel`); the published learning rates (the
+        # defaults).
         if walker:
             return HSD3TrainConfig(
                 **base, num_envs=64, steps_per_iter=1, updates_per_iter=64, batch_size=256,
-                iterations=78_125, warmup_samples=10_000, buffer_size=1_000_000,
+                iterations=78_125, warmup_samples=1_000, buffer_size=1_000_000,
                 chunk_iterations=250, eval_every=1500,
             )  # fmt: skip
         return HSD3TrainConfig(
