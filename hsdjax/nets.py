@@ -90,11 +90,17 @@ class Dense(nn.Module):
 
 
 class SkipMLP(nn.Module):
-    """D2RL trunk: h1 = relu(W1 x); h_k = relu(W_k concat[h_{k-1}, x]) for k = 2..depth."""
+    """D2RL trunk: h1 = relu(W1 x); h_k = relu(W_k concat[h_{k-1}, x]) for k = 2..depth.
+
+    ``init_groups``: layers 2..depth start in U(+-1/sqrt(init_groups * fan_in)), as one group of
+    the published ``GroupedLinear`` (its torch init counts the fan-in of the whole masked weight,
+    all groups together); 1 is torch.nn.Linear's init.
+    """
 
     hidden: int
     depth: int = 4
     matmul_dtype: Any = None
+    init_groups: int = 1
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -102,9 +108,12 @@ class SkipMLP(nn.Module):
             raise ValueError(f"SkipMLP depth must be >= 1, got {self.depth}")
         x = x.astype(jnp.float32)
         h = nn.relu(Dense(self.hidden, self.matmul_dtype, name="dense_0")(x))
+        grouped = None
+        if self.init_groups != 1:
+            grouped = uniform_init(1.0 / math.sqrt(self.init_groups * (self.hidden + x.shape[-1])))
         for i in range(1, self.depth):
             h = nn.relu(
-                Dense(self.hidden, self.matmul_dtype, name=f"dense_{i}")(
+                Dense(self.hidden, self.matmul_dtype, grouped, grouped, name=f"dense_{i}")(
                     jnp.concatenate([h, x], axis=-1)
                 )
             )
@@ -153,15 +162,17 @@ def deterministic_action(mean: Array) -> Array:
 
 
 class _QTower(nn.Module):
-    """One critic of TwinQ: SkipMLP + Dense(1) with zero-initialized kernel and bias."""
+    """One critic of TwinQ: SkipMLP + Dense(1) with zero-initialized kernel and bias; layers
+    2..depth initialized as one of ``init_groups`` groups of the published GroupedLinear."""
 
     hidden: int
     depth: int = 4
     matmul_dtype: Any = None
+    init_groups: int = 1
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        h = SkipMLP(self.hidden, self.depth, self.matmul_dtype, name="trunk")(x)
+        h = SkipMLP(self.hidden, self.depth, self.matmul_dtype, self.init_groups, name="trunk")(x)
         zeros = nn.initializers.zeros_init()
         q = Dense(1, self.matmul_dtype, kernel_init=zeros, bias_init=zeros, name="out")(h)
         return q[..., 0]
@@ -172,7 +183,9 @@ class TwinQ(nn.Module):
 
     The towers are independent (own params, own init keys) but vmapped, so each layer is one
     batched matmul for both critics: the same function as the published grouped-linear fusion.
-    Zero-initialized outputs make Q start at exactly 0.
+    Zero-initialized outputs make Q start at exactly 0. The published GroupedLinear layers
+    (2..depth) draw U(+-1/sqrt(fan_in)) with fan_in = num_critics * (hidden + n_in), the width of
+    the fused, block-masked weight; each tower's layers start in that range too.
     """
 
     hidden: int
@@ -191,7 +204,8 @@ class TwinQ(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return towers(self.hidden, self.depth, self.matmul_dtype, name="towers")(x)
+        tower = towers(self.hidden, self.depth, self.matmul_dtype, self.num_critics, name="towers")
+        return tower(x)
 
 
 class SkipQ(nn.Module):

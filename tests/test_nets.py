@@ -149,3 +149,21 @@ def test_bad_matmul_dtype_raises():
     x, _ = _inputs()
     with pytest.raises(ValueError, match="matmul_dtype"):
         nets.SkipMLP(H, matmul_dtype=jnp.float16).init(jax.random.key(0), x)
+
+
+def test_twin_q_hidden_init_matches_published_grouped_linear():
+    # The published SkipDoubleQNetwork fuses both critics: layers 2..4 are GroupedLinear with a
+    # (2H, 2(H + n_in)) weight whose torch init (kaiming_uniform a=sqrt(5), bias 1/sqrt(fan_in))
+    # draws U(+-1/sqrt(2(H + n_in))); layer 1 is a plain Linear(n_in, 2H): U(+-1/sqrt(n_in)).
+    hidden, n_in = 256, OBS + ACT
+    x, a = _inputs()
+    params = nets.TwinQ(hidden).init(jax.random.key(0), x, a)["params"]["towers"]["trunk"]
+    for i in range(4):
+        bound = n_in**-0.5 if i == 0 else (2 * (hidden + n_in)) ** -0.5
+        for name in ("kernel", "bias"):
+            w = np.asarray(params[f"dense_{i}"][name])
+            assert float(np.abs(w).max()) <= bound, (i, name)
+            assert float(np.abs(w).max()) > 0.95 * bound, (i, name)  # the whole range is used
+    # The policy trunk keeps torch.nn.Linear's init (fan-in of one layer).
+    trunk = nets.SkipMLP(hidden).init(jax.random.key(0), x)["params"]
+    assert float(np.abs(trunk["dense_1"]["kernel"]).max()) > (2 * (hidden + OBS)) ** -0.5
