@@ -633,7 +633,7 @@ def test_cached_resets_are_refreshed_with_fewer_steps_per_iteration_than_refresh
                     buffer_size=64, batch_size=8, warmup_samples=10**6,
                     env_overrides=(("horizon", 1), ("reset_interval", 1)))  # fmt: skip
     trainer = make_pretrain(config, devices=jax.devices()[:1])
-    ts = trainer.init(jax.random.PRNGKey(0))
+    ts = trainer.init_jit(jax.random.PRNGKey(0))  # jitted: run eagerly, init takes a minute
     ts = ts.replace(  # one device's view, as in local_chunk
         replay=ts.replay.replace(insert_pos=ts.replay.insert_pos[0], size=ts.replay.size[0]),
         key=ts.key[0],
