@@ -107,6 +107,39 @@ def test_config_errors(skill_dir, kwargs, match):
         downstream.make_config(preset="smoke", **kwargs)
 
 
+def test_resume_refuses_another_skill(skill_dir, tmp_path, monkeypatch):
+    # A checkpoint made with skill_dir (by hand: nothing compiles). Resumed with a different
+    # skill, the run would go on with the checkpoint's skill parameters while config.json and
+    # final_evaluation.json named the new skill's digest (and `report` pooled it with its runs).
+    config = downstream.make_config("sd", preset="smoke", skill=skill_dir)
+    saved = {**config.to_json(), "skill_digest": skill_digest(skill_dir)}
+    out = tmp_path / "run"
+    ckpt = Checkpointer(out / "checkpoints")
+    ckpt.save(3, {"x": np.zeros(2, np.float32)}, saved)
+    ckpt.close()
+    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
+    params = trainer.sac.actor.init(jax.random.PRNGKey(1), jnp.zeros((1, trainer.sac.obs_dim)))
+    other = export_skill(tmp_path / "other" / "skill", trainer, params)
+    assert skill_digest(other) != saved["skill_digest"]
+
+    class Built(Exception):
+        pass
+
+    def built(*args, **kwargs):
+        raise Built  # past the configuration checks
+
+    monkeypatch.setattr(downstream, "make_multirun", built)
+    with pytest.raises(ValueError, match="--resume with another skill"):
+        downstream.train(dataclasses.replace(config, skill=str(other)), out_dir=out, resume=True,
+                         progress=False)  # fmt: skip
+    # The same skill, moved: goes on.
+    moved = tmp_path / "moved" / "skill"
+    shutil.copytree(skill_dir, moved)
+    with pytest.raises(Built):
+        downstream.train(dataclasses.replace(config, skill=str(moved)), out_dir=out, resume=True,
+                         progress=False)  # fmt: skip
+
+
 def test_bandit_window_by_hand():
     w = BanditWindow.empty(4)
     # Two episodes end at once (arms 2 and 0), then three more: the window keeps the last 4.

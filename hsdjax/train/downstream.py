@@ -400,6 +400,19 @@ def train(
     config_json = config.to_json()
     if resume:  # checked before anything compiles
         check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
+        # The skill may move, not change: the run goes on with the checkpoint's skill parameters,
+        # so another skill's digest in config.json would misname what it was trained with.
+        saved_digest = ckpt.saved_config().get("skill_digest")
+        if (
+            config.skill is not None
+            and saved_digest is not None
+            and ((digest := skill_digest(config.skill)) != saved_digest)
+        ):
+            ckpt.close()
+            raise ValueError(
+                f"--resume with another skill: {config.skill} (digest {digest}) is not the "
+                f"skill the checkpoint was trained with (digest {saved_digest})"
+            )
     mr = multirun or make_multirun(config, skill, compiler_options)
     if config.skill is not None:  # which skill, for `report` (a path alone may move)
         config_json["skill_digest"] = skill_digest(config.skill)
