@@ -398,24 +398,22 @@ def train(
     # A new run's directory is made once the programs are built (a bad skill leaves none behind).
     ckpt = Checkpointer(out / "checkpoints") if resume else None
     config_json = config.to_json()
+    # Which skill, for `report` (a path alone may move).
+    digest = skill_digest(config.skill) if config.skill is not None else None
     if resume:  # checked before anything compiles
         check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
         # The skill may move, not change: the run goes on with the checkpoint's skill parameters,
         # so another skill's digest in config.json would misname what it was trained with.
         saved_digest = ckpt.saved_config().get("skill_digest")
-        if (
-            config.skill is not None
-            and saved_digest is not None
-            and ((digest := skill_digest(config.skill)) != saved_digest)
-        ):
+        if None not in (digest, saved_digest) and digest != saved_digest:
             ckpt.close()
             raise ValueError(
                 f"--resume with another skill: {config.skill} (digest {digest}) is not the "
                 f"skill the checkpoint was trained with (digest {saved_digest})"
             )
     mr = multirun or make_multirun(config, skill, compiler_options)
-    if config.skill is not None:  # which skill, for `report` (a path alone may move)
-        config_json["skill_digest"] = skill_digest(config.skill)
+    if digest is not None:
+        config_json["skill_digest"] = digest
     if ckpt is None and out is not None:
         ckpt = Checkpointer(out / "checkpoints")
     state = mr.init_call()
