@@ -33,8 +33,13 @@ def test_resumed_state_runs_only_what_is_left():
         return [done.iteration for _, done in driver.chunks(
             count, start, iteration_of=int, iterations=10, chunk_iterations=3)]  # fmt: skip
 
-    assert run(8) == [10]
+    assert run(8) == [9, 10]  # back on the grid of multiples of 3
     assert run(10) == []
+    # A run of 7 iterations (last chunk 6 -> 7), extended to 13 on resume, ends its chunks
+    # where a fresh 13-iteration run does (9, 12, 13), not at 10 and 13.
+    extended = [done.iteration for _, done in driver.chunks(
+        count, 7, iteration_of=int, iterations=13, chunk_iterations=3)]  # fmt: skip
+    assert extended == [9, 12, 13]
 
 
 def test_time_budget_stops_after_the_chunk_that_passes_it():

@@ -80,6 +80,7 @@ def test_presets():
         (dict(storage_dtype="float16"), "storage_dtype='float16'"),
         (dict(forward_bonus=math.inf), "forward_bonus=inf"),
         (dict(actor_lr=-1.0), "actor_lr"),
+        (dict(eval_every=4), "eval_every=4 must be 0 or a multiple of chunk_iterations=3"),
     ],
 )
 def test_config_errors_name_the_bad_value(kwargs, match):

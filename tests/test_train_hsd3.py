@@ -182,6 +182,10 @@ def test_config_presets_and_validation():
         HSD3TrainConfig(task="pretrain").validate()
     with pytest.raises(ValueError, match="unknown config"):
         preset("smoke", nope=1)
+    # Evaluations run between chunks: a period off the chunk grid would skip some.
+    with pytest.raises(ValueError, match="eval_every=100 must be 0 or a multiple of "
+                                         "chunk_iterations=250.*chunk_iterations=50"):  # fmt: skip
+        preset("parallel", eval_every=100)
 
 
 # -- a smoke run -------------------------------------------------------------------------------

@@ -533,6 +533,10 @@ def test_checkpointer_survives_kill_during_async_save(tmp_path):
         (lambda: preset("walker", "smoke", learning_rate=1.0), "learning_rate"),
         (lambda: preset("walker", "smoke", tau=2.0), "tau"),
         (lambda: preset("walker", "smoke", time_budget_min=-1), "time_budget_min=-1"),
+        (
+            lambda: preset("walker", "smoke", eval_every=7),
+            "eval_every=7 must be 0 or a multiple of chunk_iterations=3",
+        ),
         (lambda: SkillPretrainConfig.from_json({"robot": "walker", "bogus": 1}), "bogus"),
     ],
 )

@@ -24,6 +24,18 @@ def check_ints(config, names, minimum: int) -> None:
             raise ValueError(f"{name}={value!r} must be {what}")
 
 
+def check_eval_grid(config) -> None:
+    """`eval_every` is 0 or a multiple of `chunk_iterations`: evaluations run between compiled
+    chunks, so any other period would evaluate at chunk ends off the period, skipping some."""
+    every, chunk = config.eval_every, config.chunk_iterations
+    if every and every % chunk:
+        raise ValueError(
+            f"eval_every={every} must be 0 or a multiple of chunk_iterations={chunk} "
+            f"(evaluations run between compiled chunks): e.g. chunk_iterations="
+            f"{math.gcd(every, chunk)}, or eval_every={max(chunk, round(every / chunk) * chunk)}"
+        )
+
+
 def check_time_budget(config, name: str = "time_budget_min", option: str | None = None) -> None:
     """`config.<name>` is a finite number of minutes >= 0 (0: no limit), not a bool; the
     message names the field and, if given, the command-line option that sets it."""

@@ -47,12 +47,16 @@ def chunks(
 ) -> Iterator[tuple[Any, ChunkDone]]:
     """Calls `chunk` until `iterations` are done or `time_budget_min` has passed (0: no budget),
     yielding the new state and a `ChunkDone` after each call. The budget is checked after a
-    chunk, so the run stops at the first chunk that ends past it (compilation counts)."""
+    chunk, so the run stops at the first chunk that ends past it (compilation counts).
+
+    Chunks end on multiples of `chunk_iterations` (and at `iterations`), also after a resume
+    from elsewhere (a run extended past its short last chunk), so evaluations every multiple of
+    `chunk_iterations` fall where a fresh run's do."""
     budget_s = time_budget_min * 60.0
     t_start = clock()
     it = iteration_of(state)
     while it < iterations:
-        length = min(chunk_iterations, iterations - it)
+        length = min(chunk_iterations - it % chunk_iterations, iterations - it)
         t0 = clock()
         state, stats = chunk(state, length)
         stats = jax.device_get(stats)

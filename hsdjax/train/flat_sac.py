@@ -74,6 +74,7 @@ from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
     check_env_overrides,
+    check_eval_grid,
     check_ints,
     with_overrides,
 )
@@ -144,6 +145,7 @@ class FlatSACConfig:
         ]  # fmt: skip
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
+        check_eval_grid(self)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size={self.batch_size} exceeds buffer_size={self.buffer_size}")
         if self.num_envs > self.buffer_size:

@@ -69,6 +69,7 @@ from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
     check_env_overrides,
+    check_eval_grid,
     check_ints,
     with_overrides,
 )
@@ -173,6 +174,7 @@ class HSD3TrainConfig:
         ]  # fmt: skip
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
+        check_eval_grid(self)
         c = self.interval
         if isinstance(c, bool) or not isinstance(c, int) or c < 1:
             raise ValueError(

@@ -40,6 +40,7 @@ from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
     check_env_overrides,
+    check_eval_grid,
     check_ints,
     check_time_budget,
     with_overrides,
@@ -111,6 +112,7 @@ class SkillPretrainConfig:
         ]  # fmt: skip
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "checkpoint_every", "seed"), 0)
+        check_eval_grid(self)
         for name in ("actor_lr", "critic_lr", "alpha_lr", "reach_lr", "init_alpha", "tau"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (
