@@ -330,7 +330,9 @@ class DownstreamResult:
     config: DownstreamConfig
     state: Any  # batched over the R runs
     evaluation: dict[str, np.ndarray] | None  # last evaluation, (R, episodes) per key
-    evaluations: list[dict]  # every evaluations.jsonl line
+    # This call's evaluations and wall clock (of a resumed run: since the resume; evaluations.jsonl
+    # holds every evaluation of the run).
+    evaluations: list[dict]
     out_dir: Path | None
     wall_clock_s: float
     multirun: MultiRun
