@@ -51,9 +51,9 @@ def control_step(
     """One control step: `substeps` physics steps with a constant control, then `cfrc_ext`.
 
     Returns the data and `monitor` folded over the substeps by `combine` (None without a
-    monitor; all False before the first substep). The
-    data holds `cfrc_ext` of the last substep's contacts, as after MuJoCo's
-    `mj_rnePostConstraint`, and body poses of the new `qpos`, as after `mj_kinematics`.
+    monitor; all False before the first substep). The data holds `cfrc_ext` of the last
+    substep's contacts, as after MuJoCo's `mj_rnePostConstraint`, and body poses of the new
+    `qpos`, as after `mj_kinematics`.
     """
     data, seen = physics_substeps(model, data, ctrl, substeps, monitor, combine)
     # cfrc_ext reads the last substep's contacts and subtree centres, which kinematics keeps.
