@@ -77,6 +77,9 @@ def test_runs_and_goal_space_masks(skill_dir):
     two = make("hsd_bandit", goal_spaces=("x", "height+pitch"))
     assert two.runs() == [{"seed": 0, "goal_space": "x|height+pitch"}]
     assert two.allowed()[0].sum() == 2 and two.allowed()[0, NAMES.index("height+pitch")] == 1
+    # Listed in another order, or all 31 listed: the same runs, so the same labels (report rows).
+    assert make("hsd_bandit", goal_spaces=("height+pitch", "x")).runs() == two.runs()
+    assert make("hsd3", goal_spaces=tuple(reversed(NAMES))).runs() == make("hsd3").runs()
     assert downstream.make_config("sac", preset="smoke", seeds=2).runs()[1]["seed"] == 1
     assert make("sd").run.method == "sd" and make("sd_star").run.method == "sd"
     bandit = make("hsd_bandit")

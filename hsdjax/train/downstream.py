@@ -135,7 +135,10 @@ class DownstreamConfig:
         if self.method == "sd_star":
             sweep = self.goal_spaces or names
             return [{"seed": s, "goal_space": g} for g in sweep for s in seeds]
-        label = "|".join(self.goal_spaces) if self.goal_spaces else None
+        # In the goal spaces' own order, and None for all of them (the default), so that `report`
+        # puts runs on the same goal spaces, however listed, in one row.
+        chosen = [g for g in names if g in self.goal_spaces]
+        label = "|".join(chosen) if 0 < len(chosen) < len(names) else None
         return [{"seed": s, "goal_space": label} for s in seeds]
 
     def allowed(self) -> np.ndarray:
