@@ -407,16 +407,17 @@ def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ())
 
 def check_resume(
     ckpt: Checkpointer, config_json: dict, may_change: tuple[str, ...], iterations: int
-) -> None:
+) -> dict:
     """Refuses, before anything compiles, a --resume with no checkpoint, with a configuration
     other than the checkpoint's (but for `may_change`), or with fewer `iterations` than the
     checkpoint already has (it would train nothing and rewrite config.json to say less); `ckpt`
-    is closed when it refuses."""
+    is closed when it refuses. Returns the checkpoint's saved config."""
     step = ckpt.latest_step()
+    saved = {} if step is None else ckpt.saved_config()
     problem = None
     if step is None:
         problem = f"--resume: no complete checkpoint under {ckpt.directory.parent}"
-    elif diff := config_changes(ckpt.saved_config(), config_json, may_change):
+    elif diff := config_changes(saved, config_json, may_change):
         problem = f"--resume with a different configuration (fields {diff})"
     elif step > iterations:
         problem = (
@@ -426,6 +427,7 @@ def check_resume(
     if problem is not None:
         ckpt.close()
         raise ValueError(problem)
+    return saved
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

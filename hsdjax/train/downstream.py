@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hsdjax import goal_spaces as gs
+from hsdjax.robots import get_robot
 from hsdjax.train import driver, flat_sac
 from hsdjax.train import hsd3 as hsd3_train
 from hsdjax.train.checkpoint import (
@@ -65,6 +66,11 @@ EVAL_SEED = hsd3_train.EVAL_SEED
 RUN_AXIS = "runs"  # the vmap axis of independent runs in `MultiRun.chunk`
 
 RunConfig = hsd3_train.HSD3TrainConfig | flat_sac.FlatSACConfig
+
+
+def goal_space_names(robot: str) -> tuple[str, ...]:
+    """The robot's goal-space names (`gs.subset_names`), in the order of masks and labels."""
+    return gs.subset_names(get_robot(robot).goal_space)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,8 +117,7 @@ class DownstreamConfig:
         self.runs()  # checks the goal-space names
 
     def space_names(self) -> tuple[str, ...]:
-        space = {"walker": gs.walker_goal_space, "humanoid": gs.humanoid_goal_space}[self.robot]
-        return gs.subset_names(space())
+        return goal_space_names(self.robot)
 
     def runs(self) -> list[dict]:
         """[{"seed", "goal_space"}] per run; goal_space None where the method's default."""
@@ -406,10 +411,10 @@ def train(
     # Which skill, for `report` (a path alone may move).
     digest = skill_digest(config.skill) if config.skill is not None else None
     if resume:  # checked before anything compiles
-        check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
+        saved = check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
         # The skill may move, not change: the run goes on with the checkpoint's skill parameters,
         # so another skill's digest in config.json would misname what it was trained with.
-        saved_digest = ckpt.saved_config().get("skill_digest")
+        saved_digest = saved.get("skill_digest")
         if None not in (digest, saved_digest) and digest != saved_digest:
             ckpt.close()
             raise ValueError(

@@ -28,7 +28,6 @@ import shutil
 from pathlib import Path
 
 from hsdjax import envs as envs_lib
-from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream
 from hsdjax.train.checkpoint import config_changes, has_checkpoint
 from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
@@ -72,8 +71,7 @@ class PipelineConfig:
 
     def sd_star_groups(self) -> list[tuple[str, ...]]:
         """The goal spaces of each SD* stage, in `goal_spaces.subset_names` order."""
-        space = {"walker": gs.walker_goal_space, "humanoid": gs.humanoid_goal_space}[self.robot]
-        names = gs.subset_names(space())
+        names = downstream.goal_space_names(self.robot)
         k = self.sd_star_spaces_per_stage or len(names)
         return [tuple(names[i : i + k]) for i in range(0, len(names), k)]
 
