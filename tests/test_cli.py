@@ -103,6 +103,14 @@ def test_pipeline_train_overrides_and_empty_lists(monkeypatch, tmp_path):
     assert "unknown config field(s) ['bogus']" in _exit_message(
         ["pipeline", "--train-override", "bogus=1", "--out", "x"]
     )
+    # A field the pipeline sets itself is refused with the option that sets it (it was a
+    # TypeError from make_config's duplicate keyword)
+    message = _exit_message(["pipeline", "--train-override", "seeds=3", "--out", "x"])
+    assert "train_overrides ['seeds']" in message and "--seeds" in message
+    message = _exit_message(["pipeline", "--train-override", "method=sd", "--out", "x"])
+    assert "train_overrides ['method']" in message and "--methods" in message
+    with pytest.raises(ValueError, match=r"pretrain_overrides \['robot'\].*--robot"):
+        pipeline.preset("tiny", pretrain_overrides=(("robot", "humanoid"),))
     # An empty list is refused, not taken for the preset's
     assert "no tasks given" in _exit_message(["pipeline", "--tasks", "", "--out", "x"])
     assert "no methods given" in _exit_message(["pipeline", "--methods", ",", "--out", "x"])

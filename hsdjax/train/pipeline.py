@@ -66,6 +66,15 @@ class PipelineConfig:
         # Named here: the runs' own check would name their field, time_budget_min.
         check_time_budget(self, "train_time_budget_min", "--train-time-budget-min")
         check_ints(self, ("sd_star_spaces_per_stage",), 0)
+        for name, given, own in (("pretrain_overrides", self.pretrain_overrides, PRETRAIN_SET),
+                                 ("train_overrides", self.train_overrides, TRAIN_SET)):  # fmt: skip
+            try:
+                names = set(dict(given))
+            except (TypeError, ValueError):
+                raise ValueError(f"{name}={given!r} must be (name, value) pairs") from None
+            if clash := sorted(names & set(own)):
+                use = ", ".join(f"{n}: {own[n]}" for n in clash)
+                raise ValueError(f"{name} {clash}: the pipeline sets these itself ({use})")
         self.pretrain_config()
         self.train_configs(Path("<out>"))
 
@@ -109,6 +118,17 @@ class PipelineConfig:
             checkpoint_every=self.checkpoint_every,
             time_budget_min=self.train_time_budget_min, **overrides,
         )  # fmt: skip
+
+
+# Fields of the stages' configs that the pipeline sets from its own (an override of one would
+# collide with them), with what sets them instead.
+PRETRAIN_SET = {"robot": "--robot", "preset": "the pipeline preset's pretrain_preset"}
+TRAIN_SET = {
+    "robot": "--robot", "task": "--tasks", "method": "--methods", "seeds": "--seeds",
+    "preset": "the pipeline preset's train_preset", "skill": "the pipeline's own skills",
+    "goal_spaces": "--sd-star-spaces-per-stage", "checkpoint_every": "checkpoint_every",
+    "time_budget_min": "--train-time-budget-min",
+}  # fmt: skip
 
 
 def _tiny(robot: str) -> PipelineConfig:
