@@ -505,6 +505,13 @@ def check_size(**sizes: int) -> None:
             raise ValueError(f"{name}={value!r} must be an integer >= 1")
 
 
+def check_seed(seed) -> None:
+    """A ValueError unless `seed` is an int in [0, 2**32): jax.random.PRNGKey keeps 32 bits of a
+    seed (2**32 draws seed 0's course again) and raises OverflowError from 2**63."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**32:
+        raise ValueError(f"seed={seed!r} must be an integer in [0, 2**32)")
+
+
 def strip(frames: np.ndarray, count: int = 6) -> np.ndarray:
     """`count` evenly spaced frames (all of them if fewer) side by side: (H, n * W, 3)."""
     idx = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int))
@@ -552,6 +559,7 @@ def render_video(robot: str, task: str, out, steps: int = 200, seed: int = 0, wi
 
     check_output(out)
     check_size(steps=steps, width=width, height=height)
+    check_seed(seed)
     env = envs.make(robot, task)
     traj = rollout(env, jax.random.PRNGKey(seed), steps, policy)
     frames = render_frames(env, traj, width, height, camera=camera)
@@ -595,6 +603,7 @@ def overview(robot: str, out, tasks: Sequence[str] | None = None, width: int = 4
     from hsdjax import envs
 
     check_size(width=width, height=height, columns=columns)
+    check_seed(seed)
     out = Path(out)
     to_dir = out.suffix.lower() != ".png"
     grid_path = out / f"tasks_{robot}.png" if to_dir else out

@@ -153,6 +153,14 @@ SKILL = str(Path(__file__).parents[1] / "docs/results/walker_cpu_skill")  # a Wa
         (["render", "--overview", "--height", "-2", "--out", "never.png"], ["height=-2"]),
         (["rollout", "--envs", "0"], ["--envs 0"]),
         (["rollout", "--steps", "-1"], ["--steps -1"]),
+        # PRNGKey keeps 32 bits of a seed (2**32 is seed 0 again) and overflows from 2**63
+        (["train", "--method", "sac", "--seed", str(2**63)], [f"seed={2**63}", "2**32"]),
+        (["train", "--method", "sac", "--seed", str(2**32)], [f"seed={2**32}", "2**32"]),
+        (["train", "--method", "sac", "--seed", str(2**32 - 1), "--seeds", "2"],
+         ["seed + seeds - 1 = 4294967296"]),
+        (["pretrain", "--seed", str(2**32)], [f"seed={2**32}", "2**32"]),
+        (["rollout", "--seed", str(2**63)], [f"--seed {2**63}", "2**32"]),
+        (["render", "--seed", str(2**63), "--out", "never.gif"], [f"seed={2**63}", "2**32"]),
     ],
 )  # fmt: skip
 def test_bad_input_exits_with_a_message_before_anything_compiles(tmp_path, argv, words):

@@ -58,7 +58,7 @@ from hsdjax.train.checkpoint import (
     skill_directory,
 )
 from hsdjax.train.compiled import CompiledCalls
-from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
+from hsdjax.train.config_checks import check_choice, check_ints, check_seed, check_time_budget
 
 METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
 SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
@@ -106,6 +106,7 @@ class DownstreamConfig:
         if not isinstance(self.run, want):
             raise ValueError(f"method {self.method!r} needs a {want.__name__}")
         self.run.validate()
+        check_seed(self.run.seed, count=self.seeds)  # run r has seed + r
         if self.method == "sac":
             if self.goal_spaces:
                 raise ValueError("method 'sac' has no goal spaces; drop goal_spaces")

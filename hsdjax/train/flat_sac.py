@@ -76,6 +76,7 @@ from hsdjax.train.config_checks import (
     check_env_overrides,
     check_eval_grid,
     check_ints,
+    check_seed,
     with_overrides,
 )
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
@@ -145,6 +146,7 @@ class FlatSACConfig:
         ]  # fmt: skip
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
+        check_seed(self.seed)
         check_eval_grid(self)
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size={self.batch_size} exceeds buffer_size={self.buffer_size}")

@@ -71,6 +71,7 @@ from hsdjax.train.config_checks import (
     check_env_overrides,
     check_eval_grid,
     check_ints,
+    check_seed,
     with_overrides,
 )
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
@@ -174,6 +175,7 @@ class HSD3TrainConfig:
         ]  # fmt: skip
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
+        check_seed(self.seed)
         check_eval_grid(self)
         c = self.interval
         if isinstance(c, bool) or not isinstance(c, int) or c < 1:

@@ -42,6 +42,7 @@ from hsdjax.train.config_checks import (
     check_env_overrides,
     check_eval_grid,
     check_ints,
+    check_seed,
     check_time_budget,
     with_overrides,
 )
@@ -112,6 +113,7 @@ class SkillPretrainConfig:
         ]  # fmt: skip
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "checkpoint_every", "seed"), 0)
+        check_seed(self.seed)
         check_eval_grid(self)
         for name in ("actor_lr", "critic_lr", "alpha_lr", "reach_lr", "init_alpha", "tau"):
             value = getattr(self, name)
