@@ -240,6 +240,8 @@ def test_task_list_and_errors():
         envs.make("walker", "hurdles", spacing=(6.0, 3.0))
     with pytest.raises(ValueError, match="episode_length"):
         envs.make("humanoid", "stairs", episode_length=0)
+    with pytest.raises(ValueError, match=r"start=-10.0 must be >= 1.0"):
+        envs.make_config("walker", "stairs", start=-10.0)  # the robot would start on the steps
 
 
 @pytest.mark.parametrize("robot,task", PAIRS)

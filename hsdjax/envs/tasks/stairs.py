@@ -55,6 +55,13 @@ class StairsConfig(TaskConfig):
                 f"step_height={self.step_height!r} and platform_length="
                 f"{self.platform_length!r} must be > 0"
             )
+        # The robot stands at x = 0: a course from behind x = 1 starts it on or inside a step,
+        # and every step is a fall (start=-10: the torso is under the platform's surface).
+        if not self.start >= 1.0:
+            raise ValueError(
+                f"start={self.start!r} must be >= 1.0 (m): the robot starts at x = 0, in front of "
+                "the first step"
+            )
 
 
 @struct.dataclass
