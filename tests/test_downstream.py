@@ -94,6 +94,8 @@ def test_runs_and_goal_space_masks(skill_dir):
         (dict(method="hsd4"), "unknown method 'hsd4'"),
         (dict(method="sd", goal_spaces=("x", "pitch")), "SD trains one goal space"),
         (dict(method="sd", goal_spaces=("z",)), r"unknown goal space\(s\) \['z'\]"),
+        # a string, not its letters ('h', 'e', ...) as names
+        (dict(method="sd", goal_spaces="height"), r"goal_spaces='height' must be a tuple"),
         (dict(method="sd_star", goal_spaces=("x", "x")), "duplicates"),
         (dict(method="sac", goal_spaces=("x",)), "no goal spaces"),
         (dict(method="sac", skill="runs/walker"), "trains without skills"),

@@ -181,6 +181,11 @@ def make_config(
     """The method's named preset with per-run field overrides; validated. `skill`: the skill
     directory, or the pre-training run directory holding it in `skill/`."""
     check_choice("method", method, METHODS)
+    if isinstance(goal_spaces, str):  # tuple() would take its letters for names
+        raise ValueError(
+            f"goal_spaces={goal_spaces!r} must be a tuple of goal-space names, e.g. "
+            f"{tuple(g for g in goal_spaces.split(',') if g)!r}"
+        )
     if method == "sac":
         run = flat_sac.preset(preset, robot, task, **overrides)
     else:
