@@ -123,6 +123,8 @@ def cmd_train(args, field_names: list[str]) -> int:
             raise SystemExit(f"hsdjax train: --method {args.method} needs --skills DIR")
         skill = _skill_dir(args.skills)
     spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
+    if args.goal_spaces is not None and not spaces:  # as `pipeline --tasks ,`: not the default
+        raise SystemExit(f"hsdjax train: no goal spaces given (--goal-spaces {args.goal_spaces!r})")
 
     def make(**extra):
         return downstream.make_config(

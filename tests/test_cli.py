@@ -31,6 +31,9 @@ def test_train_errors_name_the_bad_value(tmp_path):
     assert "no goal spaces" in message
     message = _exit_message(["train", "--method", "sac", "--time-budget-min", "-1", "--out", "x"])
     assert "time_budget_min=-1.0" in message
+    # An empty list is refused, not taken for the method's default (as pipeline's --tasks)
+    argv = ["train", "--skills", SKILL, "--goal-spaces", ",", "--out", str(tmp_path)]
+    assert "no goal spaces given (--goal-spaces ',')" in _exit_message(argv)
 
 
 def test_train_finds_the_skill_inside_a_pretraining_run(tmp_path):
