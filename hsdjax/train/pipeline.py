@@ -126,7 +126,8 @@ PRETRAIN_SET = {"robot": "--robot", "preset": "the pipeline preset's pretrain_pr
 TRAIN_SET = {
     "robot": "--robot", "task": "--tasks", "method": "--methods", "seeds": "--seeds",
     "preset": "the pipeline preset's train_preset", "skill": "the pipeline's own skills",
-    "goal_spaces": "--sd-star-spaces-per-stage", "checkpoint_every": "checkpoint_every",
+    "goal_spaces": "--sd-star-spaces-per-stage",
+    "checkpoint_every": "the pipeline preset's checkpoint_every",
     "time_budget_min": "--train-time-budget-min",
 }  # fmt: skip
 
