@@ -310,6 +310,44 @@ def test_td_target_with_fixed_critic(agent, state):
     np.testing.assert_array_equal(y[3::4], np.asarray(batch.reward)[3::4])  # terminal: r only
 
 
+def test_td_target_queries_the_target_critic_at_s_prime_and_time_zero(agent, state):
+    # With every target-critic parameter perturbed (so that obs, goal space, goal and time all
+    # show in Q), y uses min_k Q_k(s', F, g'^F, time 0) of the float64 numpy critic for every F:
+    # the next observation, not the current one, and the option's time reset to 0 (reference
+    # 5.1), not the batch's.
+    target = _perturbed_critic_params(agent.critic, jax.random.key(5), agent.num_subsets, 7)
+    alpha_c = np.linspace(0.5, 1.5, agent.num_subsets).astype(np.float32)
+    s = state.replace(
+        target_critic_params=target, log_alpha_c=jnp.log(alpha_c), log_alpha_d=jnp.log(0.7)
+    )
+    batch = _batch(jax.random.key(1))
+    key = jax.random.key(2)
+    y = np.asarray(jax.jit(agent.td_target)(s, batch, key))
+
+    mean, log_std = agent.subgoal_policy.apply(s.policy_params["subgoal"], batch.next_obs)
+    goals, lp = (np.asarray(x, np.float64) for x in hsd3.sample_subgoals(key, mean, log_std,
+                                                                          agent.masks))  # fmt: skip
+    logits = np.asarray(agent.task_policy.apply(s.policy_params["task"], batch.next_obs))
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    next_obs, eye = np.asarray(batch.next_obs, np.float64), np.eye(agent.num_subsets)
+    q = np.array([[_critic_by_numpy(target, next_obs[i], eye[f], goals[i, f], 0.0,
+                                    agent.critic.channels).min()
+                   for f in range(agent.num_subsets)] for i in range(B)])  # fmt: skip
+    value = np.sum(p * (q - alpha_c * lp), axis=-1)
+    value += 0.7 * (-np.sum(p * np.log(p), axis=-1) - math.log(agent.num_subsets))
+    not_done = 1.0 - np.asarray(batch.terminal)
+    expected = np.asarray(batch.reward) + np.asarray(batch.discount) * not_done * value
+    np.testing.assert_allclose(y, expected, rtol=1e-4, atol=1e-4)
+    # The current observation, or the batch's time, would give other values (the check can tell).
+    i = int(np.argmax(np.asarray(batch.time)))
+    assert batch.time[i] > 0
+    obs, time = np.asarray(batch.obs[i], np.float64), float(batch.time[i])
+    for o, t in ((obs, 0.0), (next_obs[i], time)):
+        other = _critic_by_numpy(target, o, eye[0], goals[i, 0], t, agent.critic.channels).min()
+        assert abs(other - q[i, 0]) > 1e-3, (t, other, q[i, 0])
+
+
 def test_bandit_bootstraps_and_trains_its_own_goal_space(agent, state, update):
     # HSD-Bandit (uniform F): the published hsdb agent's target is r + disc (1 - term)
     # (min Q(s', F, g'^F) - alpha_c[F] lp_F) with the transition's own F, not an average over F.

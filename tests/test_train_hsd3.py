@@ -353,11 +353,14 @@ def test_evaluation_uses_fixed_seeds(multi):
     np.testing.assert_array_equal(trainer.eval_keys(2)[1], jax.random.fold_in(base, 1))
 
 
-def test_make_train_pieces_are_pure(skill_dir):
+def test_make_train_returns_the_three_pieces(skill_dir):
     from hsdjax.train.hsd3 import make_train
 
     skill = load_skill(skill_dir)
     init_fn, chunk_fn, evaluate_fn = make_train(preset("smoke"), skill)
-    assert callable(init_fn) and callable(chunk_fn) and callable(evaluate_fn)
+    # Each is a method of one trainer (for the smoke preset and this skill), ready for jax.jit
+    assert init_fn.__self__ is chunk_fn.__self__ is evaluate_fn.__self__
+    names = (init_fn.__name__, chunk_fn.__name__, evaluate_fn.__name__)
+    assert names == ("init", "chunk", "evaluate")
     trainer = make_trainer(preset("smoke"), skill)
     assert trainer.obs_size == 3 + trainer.env.spec.proprio_size  # hurdles S^+ is 3 numbers

@@ -264,7 +264,10 @@ def test_resume_matches_uninterrupted_run(smoke, resumed):
     for k, v in records[-1].items():
         if k.startswith(("learn/", "train/", "eval")) or k.startswith("controllability/"):
             assert math.isclose(v, rec_a[k], rel_tol=1e-5, abs_tol=1e-6), (k, v, rec_a[k])
-    assert "it 6/6" in printed and "(100%)" in printed
+    # The resumed call trained only the remaining chunk: one progress line, for iteration 6
+    # (a resume that ignored the checkpoint and trained from 0 would end in the same state).
+    lines = [line for line in printed.splitlines() if line.startswith("[walker/smoke]")]
+    assert len(lines) == 1 and "it 6/6" in lines[0] and "(100%)" in lines[0], printed
     assert load_skill(out / "skill").config["train_config"]["iterations"] == 6
 
 
@@ -582,7 +585,6 @@ def test_a_build_that_fails_leaves_a_directory_the_same_command_can_use(tmp_path
 
 def test_exports():
     assert set(PRESET_NAMES) == {"paper", "paper_parallel", "fast", "smoke"}
-    assert callable(pretrain) and pretrain.__name__ == "pretrain"
     for name in PRESET_NAMES:
         for robot in ("walker", "humanoid"):
             config = preset(robot, name)
