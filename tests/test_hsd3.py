@@ -279,17 +279,25 @@ def test_bfloat16_all_subsets_q_matches_the_float32_numbers():
 # The agent
 
 
-def test_td_target_with_fixed_critic(agent, state):
-    # Target critic: zero output kernel (as initialized) and biases 3 and 5 -> min Q = 3.
+def _constant_target(state):
+    """Target critic: zero output kernel (as initialized) and biases 3 and 5 -> min Q = 3."""
     target = jax.tree.map(jnp.array, state.target_critic_params)
     target["params"]["twin"]["towers"]["out"]["bias"] = jnp.array([[3.0], [5.0]])
+    return target
+
+
+def _td_case(agent, state, target, **fields):
+    """The TD target y of a fixed batch and key, with `target` as the target critic, alpha_c =
+    linspace(0.5, 1.5) over the goal spaces and alpha_d = 0.7 (other state `fields` too)."""
     alpha_c = np.linspace(0.5, 1.5, agent.num_subsets).astype(np.float32)
-    s = state.replace(
-        target_critic_params=target, log_alpha_c=jnp.log(alpha_c), log_alpha_d=jnp.log(0.7)
-    )
-    batch = _batch(jax.random.key(1))
-    key = jax.random.key(2)
-    y = np.asarray(jax.jit(agent.td_target)(s, batch, key))
+    s = state.replace(target_critic_params=target, log_alpha_c=jnp.log(alpha_c),
+                      log_alpha_d=jnp.log(0.7), **fields)  # fmt: skip
+    batch, key = _batch(jax.random.key(1)), jax.random.key(2)
+    return s, batch, key, np.asarray(jax.jit(agent.td_target)(s, batch, key)), alpha_c
+
+
+def test_td_target_with_fixed_critic(agent, state):
+    s, batch, key, y, alpha_c = _td_case(agent, state, _constant_target(state))  # min Q = 3
 
     @jax.jit
     def policy_outputs(params, obs):
@@ -316,13 +324,7 @@ def test_td_target_queries_the_target_critic_at_s_prime_and_time_zero(agent, sta
     # the next observation, not the current one, and the option's time reset to 0 (reference
     # 5.1), not the batch's.
     target = _perturbed_critic_params(agent.critic, jax.random.key(5), agent.num_subsets, 7)
-    alpha_c = np.linspace(0.5, 1.5, agent.num_subsets).astype(np.float32)
-    s = state.replace(
-        target_critic_params=target, log_alpha_c=jnp.log(alpha_c), log_alpha_d=jnp.log(0.7)
-    )
-    batch = _batch(jax.random.key(1))
-    key = jax.random.key(2)
-    y = np.asarray(jax.jit(agent.td_target)(s, batch, key))
+    s, batch, key, y, alpha_c = _td_case(agent, state, target)
 
     mean, log_std = agent.subgoal_policy.apply(s.policy_params["subgoal"], batch.next_obs)
     goals, lp = (np.asarray(x, np.float64) for x in hsd3.sample_subgoals(key, mean, log_std,
@@ -351,14 +353,8 @@ def test_td_target_queries_the_target_critic_at_s_prime_and_time_zero(agent, sta
 def test_bandit_bootstraps_and_trains_its_own_goal_space(agent, state, update):
     # HSD-Bandit (uniform F): the published hsdb agent's target is r + disc (1 - term)
     # (min Q(s', F, g'^F) - alpha_c[F] lp_F) with the transition's own F, not an average over F.
-    target = jax.tree.map(jnp.array, state.target_critic_params)
-    target["params"]["twin"]["towers"]["out"]["bias"] = jnp.array([[3.0], [5.0]])
-    alpha_c = np.linspace(0.5, 1.5, agent.num_subsets).astype(np.float32)
-    s = state.replace(target_critic_params=target, log_alpha_c=jnp.log(alpha_c),
-                      log_alpha_d=jnp.log(0.7), uniform=jnp.ones((), jnp.float32))  # fmt: skip
-    batch = _batch(jax.random.key(1))
-    key = jax.random.key(2)
-    y = np.asarray(jax.jit(agent.td_target)(s, batch, key))
+    s, batch, key, y, alpha_c = _td_case(agent, state, _constant_target(state),
+                                         uniform=jnp.ones((), jnp.float32))  # fmt: skip
     mean, log_std = agent.subgoal_policy.apply(s.policy_params["subgoal"], batch.next_obs)
     _, lp = hsd3.sample_subgoals(key, mean, log_std, agent.masks)
     f = np.asarray(batch.action_subset)
