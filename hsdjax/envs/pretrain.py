@@ -150,11 +150,7 @@ class PretrainEnv(RobotEnv):
 
     def reset(self, key: jax.Array) -> State:
         k_data, k_init, k_goal, key = jax.random.split(key, 4)
-        # The episode's start and the cached next one in one vectorized call: one copy of the
-        # physics in the compiled program instead of two (Walker reset: 12.6 -> 10.1 s to trace
-        # and compile on a CPU; Humanoid 24 -> 18 s).
-        both = jax.vmap(self.initial_data)(jnp.stack([k_data, k_init]))
-        data, init_data = (jax.tree.map(lambda a, i=i: a[i], both) for i in (0, 1))
+        data, init_data = self.initial_pair(jnp.stack([k_data, k_init]))
         features = self.robot.goal_features(data)
         goal = self.sample_goal(k_goal, features, jnp.ones((), jnp.int32))
         obs = self.observe(data, features, goal)

@@ -289,10 +289,7 @@ class TaskEnv(RobotEnv):
 
     def reset(self, key: jax.Array) -> State:
         k_data, k_course, key = jax.random.split(key, 3)
-        # The episode's start and the cached next one in one vectorized call: one copy of the
-        # physics in the compiled program instead of two.
-        both = jax.vmap(self.initial_data)(jax.random.split(k_data, 2))
-        data, init_data = (jax.tree.map(lambda a, i=i: a[i], both) for i in (0, 1))
+        data, init_data = self.initial_pair(jax.random.split(k_data, 2))
         course = self.sample_course(k_course)
         task = TaskState(course, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32))
         features = self.goal_features(data, course)
