@@ -174,7 +174,7 @@ class HSD3TrainConfig:
             "buffer_size", "hidden", "depth", "chunk_iterations", "eval_episodes",
         ]  # fmt: skip
         check_ints(self, positive, 1)
-        check_ints(self, ("warmup_samples", "eval_every", "refresh_period", "seed"), 0)
+        check_ints(self, ("warmup_samples", "eval_every", "refresh_period"), 0)
         check_seed(self.seed)
         check_eval_grid(self)
         c = self.interval

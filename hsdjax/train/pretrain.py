@@ -112,7 +112,7 @@ class SkillPretrainConfig:
             "eval_envs_per_space", "controllability_samples",
         ]  # fmt: skip
         check_ints(self, positive, 1)
-        check_ints(self, ("warmup_samples", "eval_every", "checkpoint_every", "seed"), 0)
+        check_ints(self, ("warmup_samples", "eval_every", "checkpoint_every"), 0)
         check_seed(self.seed)
         check_eval_grid(self)
         for name in ("actor_lr", "critic_lr", "alpha_lr", "reach_lr", "init_alpha", "tau"):
