@@ -419,17 +419,26 @@ def test_scan_update_matches_sequential_updates_and_multi_update(agent, state, u
     )
     assert int(scanned.step) == 2 and all(bool(jnp.isfinite(v)) for v in metrics.values())
 
-    # multi_update (replay sampling inside the scan) is the same update: check it traces.
-    buffer = replay.add(replay.init(jax.tree.map(lambda x: x[0], batches[0]), 64), batches[0])
-    out, metrics = jax.eval_shape(
-        lambda s, r, k: agent.multi_update(s, r, k, num_updates=2, batch_size=B),
-        state,
-        buffer,
-        jax.random.key(0),
+    # multi_update: each step draws its own uniform replay batch (the key's first half) and
+    # updates on it (the second half); the state carries over and the metrics are averaged.
+    data = jax.tree.map(lambda *x: jnp.concatenate(x), *batches)
+    buffer = replay.add(replay.init(jax.tree.map(lambda x: x[0], data), 64), data)
+    multi = jax.jit(agent.multi_update, static_argnames=("num_updates", "batch_size"))
+    out, metrics = multi(state, buffer, key, num_updates=2, batch_size=B)
+    s, steps = state, []
+    for k in jax.random.split(key, 2):
+        k_sample, k_update = jax.random.split(k)
+        s, m = update(s, replay.sample(buffer, k_sample, B), k_update)
+        steps.append(m)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+        (out.policy_params, out.critic_params, out.log_alpha_c),
+        (s.policy_params, s.critic_params, s.log_alpha_c),
     )
-    assert out.step.shape == () and set(metrics) == set(
-        jax.eval_shape(agent.update, state, batches[0], key)[1]
-    )
+    assert int(out.step) == 2 and set(metrics) == set(steps[0])
+    for name, value in metrics.items():
+        np.testing.assert_allclose(value, (steps[0][name] + steps[1][name]) / 2, rtol=1e-4,
+                                   atol=1e-6, err_msg=name)  # fmt: skip
 
 
 def test_act_deterministic_and_sampled(agent, state):
