@@ -36,6 +36,15 @@ SubstepMonitor = Callable[[mjx.Model, mjx.Data], Any]
 CombineEvents = Callable[[Any, Any], Any]
 
 
+# `mjx.step` jitted once for the process: jit caches its jaxpr per model structure and shapes, so
+# the physics of a reset, a step and an evaluation (and of every later program, e.g. a test's) is
+# traced from MJX's Python once instead of once per call site and program. XLA inlines the call:
+# the compiled program and its results are the same (bitwise, checked on Walker GoalWall).
+# Tracing is about 40% of building a program on a CPU; Walker's task tests took 237 s instead of
+# 261, flat SAC's 111 s instead of 128.
+_mjx_step = jax.jit(mjx.step)
+
+
 def any_substep(seen: Any, new: Any) -> Any:
     return jax.tree.map(jnp.logical_or, seen, new)
 
@@ -81,12 +90,12 @@ def physics_substeps(
     data = data.replace(ctrl=ctrl)
 
     if monitor is None:
-        data = jax.lax.fori_loop(0, substeps, lambda _, d: mjx.step(model, d), data)
+        data = jax.lax.fori_loop(0, substeps, lambda _, d: _mjx_step(model, d), data)
         return data, None
 
     def body(carry, _):
         d, seen = carry
-        d = mjx.step(model, d)
+        d = _mjx_step(model, d)
         seen = combine(seen, monitor(model, d))
         return (d, seen), None
 
