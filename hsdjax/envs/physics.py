@@ -36,13 +36,14 @@ SubstepMonitor = Callable[[mjx.Model, mjx.Data], Any]
 CombineEvents = Callable[[Any, Any], Any]
 
 
-# `mjx.step` jitted once for the process: jit caches its jaxpr per model structure and shapes, so
-# the physics of a reset, a step and an evaluation (and of every later program, e.g. a test's) is
-# traced from MJX's Python once instead of once per call site and program. XLA inlines the call:
-# the compiled program and its results are the same (bitwise, checked on Walker GoalWall).
-# Tracing is about 40% of building a program on a CPU; Walker's task tests took 237 s instead of
-# 261, flat SAC's 111 s instead of 128.
+# `mjx.step` and `mjx.kinematics` jitted once for the process: jit caches their jaxprs per model
+# structure and shapes, so the physics of a reset, a step and an evaluation (and of every later
+# program, e.g. a test's) is traced from MJX's Python once instead of once per call site and
+# program. XLA inlines the calls: the compiled program and its results are the same (bitwise,
+# checked on Walker GoalWall). Tracing is about 40% of building a program on a CPU; Walker's task
+# tests took 237 s instead of 261, flat SAC's 111 s instead of 128.
 _mjx_step = jax.jit(mjx.step)
+_mjx_kinematics = jax.jit(mjx.kinematics)
 
 
 def any_substep(seen: Any, new: Any) -> Any:
@@ -66,7 +67,7 @@ def control_step(
     """
     data, seen = physics_substeps(model, data, ctrl, substeps, monitor, combine)
     # cfrc_ext reads the last substep's contacts and subtree centres, which kinematics keeps.
-    return mjx.kinematics(model, with_contact_forces(model, data)), seen
+    return _mjx_kinematics(model, with_contact_forces(model, data)), seen
 
 
 def with_contact_forces(model: mjx.Model, data: mjx.Data) -> mjx.Data:
