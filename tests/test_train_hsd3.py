@@ -33,6 +33,7 @@ from hsdjax.train.hsd3 import (
     make_trainer,
     preset,
 )
+from hsdjax.train.pretrain import policy_input
 
 # The same programs as test_downstream.py's SD* and HSD-Bandit runs: one worker, one cache.
 pytestmark = [
@@ -131,20 +132,22 @@ def test_per_step_update_wraps_yaw_like_the_absolute_target():
 
 
 def test_skill_observation_matches_pretraining_layout():
+    # The skill must see under HSD-3 what it saw in pre-training: the pre-training side is the
+    # environment's own observation (PretrainEnv.observe) through the pre-training policy input.
     env = envs_lib.make("walker", "pretrain")
     n = WALKER.dim
     assert env.spec.extra_layout == (("relative_goal", n), ("goal_space_mask", n))
-    proprio = jnp.arange(env.spec.proprio_size, dtype=jnp.float32)
+    data = env._template.replace(qvel=jnp.linspace(-1.0, 1.0, env.mj_model.nv))
     f = _subset(WALKER, "height+pitch")
     mask = hier.subset_mask(WALKER, f)
     target = hier.backproject(WALKER, S0, f, jnp.full(n, 0.3))
-    rel = hier.relative_goal(WALKER, S0, target, mask)
-    obs = hier.skill_observation(proprio, rel, mask)
-    assert obs.shape == (env.spec.observation_size,)
-    # PretrainEnv.observe's extra part for the same goal, and the policy input layout.
     goal = envs_lib.pretrain.Goal(jnp.int32(f), mask, target, jnp.int32(0), jnp.int32(1))
-    extra = jnp.concatenate([gs.relative_goal(WALKER, S0, goal.target, goal.mask), goal.mask])
-    np.testing.assert_allclose(obs, jnp.concatenate([proprio, extra]), atol=0)
+    pretraining = policy_input(env.observe(data, jnp.asarray(S0), goal))
+    rel = hier.relative_goal(WALKER, S0, target, mask)
+    obs = hier.skill_observation(env.proprioception(data), rel, mask)
+    assert obs.shape == (env.spec.observation_size,)
+    np.testing.assert_allclose(obs, pretraining, atol=0)
+    proprio = jnp.arange(env.spec.proprio_size, dtype=jnp.float32)
     observation = envs_lib.Observation(proprio, jnp.ones(3), jnp.asarray(S0))
     np.testing.assert_allclose(
         hier.high_level_observation(observation), jnp.concatenate([jnp.ones(3), proprio])
@@ -218,12 +221,21 @@ def run(multi):
 
 
 def test_skill_acts_with_tanh_mean(skill_dir):
+    # Reference: the loaded weights through the published D2RL actor in float64 numpy (4 ReLU
+    # layers, layers 2..4 on concat[h, obs]; the action is tanh of the mean head).
     skill = load_skill(skill_dir)
-    obs = jax.random.normal(jax.random.PRNGKey(1), (3, skill.obs_size))
-    mean, _ = skill.policy.apply(skill.params, obs)
-    np.testing.assert_allclose(hier.skill_action(skill, obs), jnp.tanh(mean), atol=1e-6)
+    obs = np.asarray(jax.random.normal(jax.random.PRNGKey(1), (3, skill.obs_size)), np.float64)
+    p = jax.tree.map(lambda x: np.asarray(x, np.float64), skill.params["params"])
+    layer = lambda x, q: x @ q["kernel"] + q["bias"]  # noqa: E731
+    h = np.maximum(layer(obs, p["trunk"]["dense_0"]), 0.0)
+    for i in range(1, len(p["trunk"])):
+        h = np.maximum(layer(np.concatenate([h, obs], -1), p["trunk"][f"dense_{i}"]), 0.0)
+    expected = np.tanh(layer(h, p["mean"]))
+    assert len(p["trunk"]) == 4 and expected.shape == (3, skill.action_size)
+    np.testing.assert_allclose(hier.skill_action(skill, obs), expected, atol=1e-5)
+    # Parameters passed in (as a jitted caller does) act the same.
     np.testing.assert_allclose(
-        hier.skill_action(skill, obs, skill.params), skill.act(obs), atol=1e-6
+        jax.jit(hier.skill_action, static_argnums=0)(skill, obs, skill.params), expected, atol=1e-5
     )
 
 
