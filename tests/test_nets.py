@@ -139,7 +139,11 @@ def test_bf16_matmuls_close_to_float32_and_params_float32():
         )
         for o, o16 in zip(out, out16, strict=True):
             assert o16.dtype == jnp.float32
-            np.testing.assert_allclose(o16, o, rtol=0.05, atol=0.05)
+            # Relative to how much the output varies over the inputs: a fresh critic's output
+            # layer starts in U(+-0.003), so its outputs differ by ~1e-3 (bf16 errs by ~0.5% of
+            # that, the policy by ~0.4% of its spread); a fixed tolerance would pass anything.
+            spread = float(np.ptp(np.asarray(o)))
+            assert spread > 0 and float(np.abs(o16 - o).max()) <= 0.02 * spread
     q16 = nets.TwinQ(H, matmul_dtype=jnp.bfloat16)
     p = q16.init(jax.random.key(0), x, a)
     assert q16.apply(p, x, a).shape == (2, B)
