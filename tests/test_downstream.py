@@ -235,18 +235,22 @@ def test_resume_matches_uninterrupted_run(sd_star, tmp_path, monkeypatch):
     assert sparser.checkpoint_every != result.config.checkpoint_every
     resumed = downstream.train(sparser, out_dir=killed, resume=True, progress=False,
                                multirun=result.multirun)  # fmt: skip
-    for a, b in zip(jax.tree.leaves(result.state.agent), jax.tree.leaves(resumed.state.agent),
-                    strict=True):  # fmt: skip
+    # The whole state (agents, replay, environments, keys), not only the agents, goes on as in
+    # the uninterrupted run.
+    for a, b in zip(jax.tree.leaves(result.state), jax.tree.leaves(resumed.state), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(resumed.state.iteration), [6, 6])
-    assert resumed.evaluations[-1]["return"] == result.evaluations[-1]["return"]
 
-    # The iterations logged after the step-3 checkpoint are logged again, not twice.
-    def logged(path):
-        return [json.loads(line)["iteration"] for line in path.read_text().splitlines()]
+    # The iterations logged after the step-3 checkpoint are logged again, not twice, and every
+    # evaluation (the one before the checkpoint included) has the uninterrupted run's returns.
+    def logged(path, field="iteration"):
+        return [json.loads(line)[field] for line in path.read_text().splitlines()]
 
     for name in ("metrics.jsonl", "evaluations.jsonl"):
         assert logged(killed / name) == logged(out / name), name
+    assert len(logged(out / "evaluations.jsonl")) == 2
+    np.testing.assert_allclose(logged(killed / "evaluations.jsonl", "return"),
+                               logged(out / "evaluations.jsonl", "return"), rtol=1e-5)  # fmt: skip
     other = dataclasses.replace(result.config, goal_spaces=("x",))
     with pytest.raises(ValueError, match="different configuration"):
         downstream.train(other, out_dir=killed, resume=True, progress=False)
