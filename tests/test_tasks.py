@@ -13,11 +13,11 @@ by row), then take T steps. Every scenario below is a row of that one batch:
   row 7 (most tasks): two steps before the time limit                 -> done, not terminal
 
 CI time: of the Humanoid's task programs (about 30 s of compilation each on a CPU) Hurdles,
-GoalWall and PoleBalance run by default; the other four run with HSDJAX_TEST_ALL_TASKS=1. Their
-task code is shared with the Walker's, which runs always, and with the Humanoid's Hurdles (the
-obstacle line, the corridor walls); what is the Humanoid's own (PoleBalance's ball joint,
-GoalWall's ball free in 3D) always runs. Their Humanoid course ranges are checked in
-`test_course_randomization`.
+GoalWall and PoleBalance run by default; the other four (and the Humanoid's contact-cap test on
+Stairs, 30-45 s of compilation) run with HSDJAX_TEST_ALL_TASKS=1. Their task code is shared with
+the Walker's, which runs always, and with the Humanoid's Hurdles (the obstacle line, the corridor
+walls); what is the Humanoid's own (PoleBalance's ball joint, GoalWall's ball free in 3D) always
+runs. Their Humanoid course ranges are checked in `test_course_randomization`.
 
 Obstacle scenarios lift the robot 0.3 m and make the course harmless (low hurdles, high bars)
 so that no contact interferes with the scripted motion. Expected values come from the appendix
@@ -315,7 +315,7 @@ def test_gaps_start_platform_is_not_lava(robot):
     assert np.all(np.concatenate(ended) == 0.0)
 
 
-@pytest.mark.parametrize("robot", envs.ROBOTS)
+@pytest.mark.parametrize("robot", robots("stairs"))  # the Humanoid's: with its Stairs
 def test_contact_cap_keeps_the_physics_on_stairs(robot):
     # The XMLs keep only the deepest `max_contact_points` contacts; with five step boxes MJX
     # would emit several times more, nearly all inactive. States come from robots dropped onto
