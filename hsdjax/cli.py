@@ -197,12 +197,15 @@ def cmd_rollout(args) -> int:
     import jax
 
     from hsdjax import envs
+    from hsdjax.seeds import check_seed
 
     for name in ("envs", "steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"hsdjax rollout: --{name} {getattr(args, name)} must be >= 1")
-    if not 0 <= args.seed < 2**32:  # jax.random.PRNGKey keeps 32 bits of a seed
-        raise SystemExit(f"hsdjax rollout: --seed {args.seed} must be in [0, 2**32)")
+    try:
+        check_seed(args.seed, "--seed")
+    except ValueError as e:
+        raise SystemExit(f"hsdjax rollout: {e}") from None
     env = envs.make(args.robot, "pretrain")
     n, nu = args.envs, env.spec.action_size
 

@@ -47,6 +47,8 @@ import mujoco
 import numpy as np
 from flax import struct
 
+from hsdjax.seeds import check_seed as _check_seed
+
 HEADLESS_BACKENDS = ("egl", "osmesa")
 FORMATS = (".mp4", ".gif", ".png")
 DEFAULT_OBSTACLE_RGBA = (0.8, 0.3, 0.3, 1.0)
@@ -506,10 +508,8 @@ def check_size(**sizes: int) -> None:
 
 
 def check_seed(seed) -> None:
-    """A ValueError unless `seed` is an int in [0, 2**32): jax.random.PRNGKey keeps 32 bits of a
-    seed (2**32 draws seed 0's course again) and raises OverflowError from 2**63."""
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**32:
-        raise ValueError(f"seed={seed!r} must be an integer in [0, 2**32)")
+    """`hsdjax.seeds.check_seed`, numpy integers accepted (as `check_size` accepts them)."""
+    _check_seed(int(seed) if isinstance(seed, np.integer) else seed)
 
 
 def strip(frames: np.ndarray, count: int = 6) -> np.ndarray:

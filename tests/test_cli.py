@@ -162,7 +162,7 @@ SKILL = str(Path(__file__).parents[1] / "docs/results/walker_cpu_skill")  # a Wa
         (["train", "--method", "sac", "--seed", str(2**32 - 1), "--seeds", "2"],
          ["seed + seeds - 1 = 4294967296"]),
         (["pretrain", "--seed", str(2**32)], [f"seed={2**32}", "2**32"]),
-        (["rollout", "--seed", str(2**63)], [f"--seed {2**63}", "2**32"]),
+        (["rollout", "--seed", str(2**63)], [f"--seed={2**63}", "2**32"]),
         (["render", "--seed", str(2**63), "--out", "never.gif"], [f"seed={2**63}", "2**32"]),
     ],
 )  # fmt: skip
