@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from hsdjax.seeds import SEED_LIMIT, check_seed  # noqa: F401 (the configurations' seed check)
+from hsdjax.seeds import check_seed  # noqa: F401 (re-exported: the configurations import it here)
 
 DTYPES = ("float32", "bfloat16")
 
