@@ -247,12 +247,19 @@ class MultiRun(CompiledCalls):
             return self.trainer.run_axes(one)
         return jax.tree.map(lambda _: 0, one)
 
-    def init(self, keys: jax.Array, per_run: dict[str, jax.Array]) -> Any:
-        def one(key, run_data):
-            states = self.trainer.reset_envs(self.trainer.env_keys(key))
-            return self._init_one(key, states, run_data)
-
-        return jax.vmap(one, out_axes=self.axes)(keys, per_run)
+    def init(self, keys: jax.Array, per_run: dict[str, jax.Array]) -> tuple[Any, Any]:
+        """The R runs' initial state and the evaluation episodes' initial states (`eval_states`).
+        Every environment of both is reset by one flat vmapped call: the program holds one copy
+        of the reset physics, where a separate evaluation reset compiled another program."""
+        trainer = self.trainer
+        env_keys = jax.vmap(trainer.env_keys)(keys)  # (R, E, 2)
+        r, e = env_keys.shape[:2]
+        both = trainer.reset_envs(
+            jnp.concatenate([env_keys.reshape(r * e, -1), trainer.eval_keys()])
+        )
+        runs = jax.tree.map(lambda x: x[: r * e].reshape(r, e, *x.shape[1:]), both)
+        evals = jax.tree.map(lambda x: x[r * e :], both)
+        return jax.vmap(self._init_one, out_axes=self.axes)(keys, runs, per_run), evals
 
     @functools.cached_property
     def _vmapped_trainer(self) -> Any:
@@ -283,7 +290,8 @@ class MultiRun(CompiledCalls):
 
     def init_call(self) -> Any:
         """The R runs' initial state; every leaf its own buffer (the chunk donates it)."""
-        state = self._call("init", jax.jit(self.init), (self.keys(), self._per_run()))
+        state, evals = self._call("init", jax.jit(self.init), (self.keys(), self._per_run()))
+        vars(self).setdefault("_eval_states", evals)  # `_eval_states` without a program of its own
         return self._call("copy", jax.jit(lambda s: jax.tree.map(jnp.copy, s)), (state,))
 
     @functools.cached_property
@@ -295,6 +303,7 @@ class MultiRun(CompiledCalls):
 
     @functools.cached_property
     def _eval_states(self) -> Any:
+        """The evaluation episodes' initial states: those `init_call` reset, else reset here."""
         return self._call("reset_eval", jax.jit(self.eval_states), ())
 
     def finite_runs(self, state: Any) -> jax.Array:
