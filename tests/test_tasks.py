@@ -315,7 +315,7 @@ def test_gaps_start_platform_is_not_lava(robot):
     assert np.all(np.concatenate(ended) == 0.0)
 
 
-@pytest.mark.parametrize("robot", robots("stairs"))  # the Humanoid's: with its Stairs
+@pytest.mark.parametrize("robot", robots("stairs"))  # Humanoid: opt-in, as its Stairs program
 def test_contact_cap_keeps_the_physics_on_stairs(robot):
     # The XMLs keep only the deepest `max_contact_points` contacts; with five step boxes MJX
     # would emit several times more, nearly all inactive. States come from robots dropped onto
