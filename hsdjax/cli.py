@@ -202,10 +202,7 @@ def cmd_rollout(args) -> int:
     for name in ("envs", "steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"hsdjax rollout: --{name} {getattr(args, name)} must be >= 1")
-    try:
-        check_seed(args.seed, "--seed")
-    except ValueError as e:
-        raise SystemExit(f"hsdjax rollout: {e}") from None
+    check_seed(args.seed, "--seed")  # main() turns its ValueError into 'hsdjax rollout: ...'
     env = envs.make(args.robot, "pretrain")
     n, nu = args.envs, env.spec.action_size
 
