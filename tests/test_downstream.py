@@ -88,6 +88,27 @@ def test_runs_and_goal_space_masks(skill_dir):
     assert make("hsd_bandit", critic_input="plain").run.agent_config().critic_input == "plain"
 
 
+def test_config_json_round_trip(skill_dir):
+    # What a checkpoint saves is what playback (hsdjax render --run) rebuilds the run from.
+    configs = [
+        downstream.make_config("hsd3", preset="smoke", seeds=3, skill=skill_dir,
+                               env_overrides=(("spacing", (4.0, 6.0)), ("episode_length", 30))),
+        downstream.make_config("sd_star", preset="paper", skill=skill_dir,
+                               goal_spaces=("x", "pitch"), checkpoint_every=10),
+        downstream.make_config("hsd_bandit", task="pole_balance", preset="parallel",
+                               skill=skill_dir, critic_input="plain", time_budget_min=5.0),
+        downstream.make_config("sac", robot="humanoid", task="stairs", forward_bonus=0.1),
+    ]  # fmt: skip
+    for config in configs:
+        saved = json.loads(json.dumps(config.to_json()))
+        assert downstream.DownstreamConfig.from_json(saved) == config
+    saved["run"]["bogus"] = 1
+    with pytest.raises(ValueError, match=r"unknown run config field\(s\) \['bogus'\]"):
+        downstream.DownstreamConfig.from_json(saved)
+    with pytest.raises(ValueError, match="unknown method 'hsd4'"):
+        downstream.DownstreamConfig.from_json({**saved, "method": "hsd4"})
+
+
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [

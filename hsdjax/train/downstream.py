@@ -156,6 +156,29 @@ class DownstreamConfig:
             rows.append([float(n in chosen) for n in names])
         return np.asarray(rows, np.float32)
 
+    @staticmethod
+    def from_json(d: dict) -> DownstreamConfig:
+        """The configuration `to_json` wrote (a run's config.json or checkpoint config)."""
+        method = d.get("method")
+        check_choice("method", method, METHODS)
+        cls = flat_sac.FlatSACConfig if method == "sac" else hsd3_train.HSD3TrainConfig
+        run = dict(d["run"])
+        run.pop("interval", None)  # HSD3TrainConfig.to_json adds c, derived from the fields
+        # JSON made the overrides a dict (in their order) and tuples lists (hurdles' spacing).
+        overrides = run.get("env_overrides", {})
+        run["env_overrides"] = tuple(
+            (k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()
+        )  # fmt: skip
+        valid = {f.name for f in dataclasses.fields(cls)}
+        if unknown := sorted(set(run) - valid):
+            raise ValueError(f"unknown run config field(s) {unknown}; valid: {sorted(valid)}")
+        return DownstreamConfig(
+            method=method, run=cls(**run), seeds=int(d["seeds"]),
+            goal_spaces=tuple(d.get("goal_spaces", ())), skill=d.get("skill"),
+            checkpoint_every=int(d.get("checkpoint_every", 0)),
+            time_budget_min=float(d.get("time_budget_min", 0.0)),
+        )  # fmt: skip
+
     def to_json(self) -> dict:
         return {
             "robot": self.robot, "task": self.task, "method": self.method,
@@ -251,6 +274,13 @@ class MultiRun(CompiledCalls):
         """The R runs' initial state and the evaluation episodes' initial states (`eval_states`).
         Every environment of both is reset by one flat vmapped call: the program holds one copy
         of the reset physics, where a separate evaluation reset compiled another program."""
+        runs, evals = self.reset_all(keys)
+        return jax.vmap(self._init_one, out_axes=self.axes)(keys, runs, per_run), evals
+
+    def reset_all(self, keys: jax.Array) -> tuple[Any, Any]:
+        """(the R runs' training environments, the evaluation episodes' initial states), reset
+        as `init` resets them (one flat batch: XLA may round a reset of another batch size
+        differently in the last bits)."""
         trainer = self.trainer
         env_keys = jax.vmap(trainer.env_keys)(keys)  # (R, E, 2)
         r, e = env_keys.shape[:2]
@@ -258,8 +288,7 @@ class MultiRun(CompiledCalls):
             jnp.concatenate([env_keys.reshape(r * e, -1), trainer.eval_keys()])
         )
         runs = jax.tree.map(lambda x: x[: r * e].reshape(r, e, *x.shape[1:]), both)
-        evals = jax.tree.map(lambda x: x[r * e :], both)
-        return jax.vmap(self._init_one, out_axes=self.axes)(keys, runs, per_run), evals
+        return runs, jax.tree.map(lambda x: x[r * e :], both)
 
     @functools.cached_property
     def _vmapped_trainer(self) -> Any:
@@ -275,9 +304,6 @@ class MultiRun(CompiledCalls):
     def evaluate(self, state: Any, eval_states: Any, key: jax.Array) -> dict:
         run = jax.vmap(self.trainer.evaluate_from, in_axes=(self.axes, None, None))
         return run(state, eval_states, key)
-
-    def eval_states(self) -> Any:
-        return self.trainer.reset_envs(self.trainer.eval_keys())
 
     def run_state(self, state: Any, r: int) -> Any:
         """Run r's state alone (unbatched), e.g. for the single-run trainer's functions."""
@@ -303,8 +329,10 @@ class MultiRun(CompiledCalls):
 
     @functools.cached_property
     def _eval_states(self) -> Any:
-        """The evaluation episodes' initial states: those `init_call` reset, else reset here."""
-        return self._call("reset_eval", jax.jit(self.eval_states), ())
+        """The evaluation episodes' initial states: those `init_call` reset, else reset as it
+        does (a run restored without `init_call`, e.g. for playback)."""
+        reset = jax.jit(lambda keys: self.reset_all(keys)[1])
+        return self._call("reset_eval", reset, (self.keys(),))
 
     def finite_runs(self, state: Any) -> jax.Array:
         """(R,) bool: whether every floating leaf of a run's agent is finite."""

@@ -80,6 +80,7 @@ from hsdjax.train.config_checks import (
     with_overrides,
 )
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
+from hsdjax.train.single_run import nan_to_zero as _nan_to_zero
 
 Array = jax.Array
 
@@ -237,10 +238,6 @@ class FlatSACTrainState:
     key: Array
     iteration: Array  # int32
     samples: Array  # int32 environment steps taken so far (all environments)
-
-
-def _nan_to_zero(x: Array) -> Array:
-    return jnp.where(jnp.isfinite(x), x, 0.0)
 
 
 def forward_velocity_index(robot) -> int:
@@ -467,39 +464,18 @@ class FlatSACTrainer(SingleRunTrainer):
 
     # -- evaluation ----------------------------------------------------------------------------
 
-    def evaluate_from(self, state, eval_states: envs_lib.State, key: Array) -> dict:
-        """Deterministic episodes (tanh of the policy mean) from `eval_states` (one per
-        environment) until done or the episode length: per-episode `return` (sum of task
-        rewards, no shaping), `score` (info["episode_score"] at the episode's end) and `length`.
-
-        `state` is a `FlatSACTrainState` or the actor parameters (`state.agent.actor_params`).
-        """
+    def greedy_policy(self, state):
+        """Deterministic actions (tanh of the policy mean), no carry; `state` is a
+        `FlatSACTrainState` or the actor parameters (`state.agent.actor_params`). See
+        `SingleRunTrainer.evaluate_from`, which runs it on the evaluation episodes."""
         params = state.agent.actor_params if isinstance(state, FlatSACTrainState) else state
-        e = eval_states.reset.shape[0]
-        zeros = jnp.zeros((e,), jnp.float32)
 
-        def cond(carry):
-            t, _, active, *_ = carry
-            return (t < self.episode_length) & jnp.any(active)
-
-        def body(carry):
-            t, states, active, ret, score, length, key = carry
-            key, k = jax.random.split(key)
+        def step(states, carry, key):
             obs = hier.high_level_observation(states.obs)
-            action = self.agent.act(params, obs, k, deterministic=True)
-            nxt = jax.vmap(self.env.step)(states, action)
-            ret = ret + jnp.where(active, _nan_to_zero(nxt.reward), 0.0)
-            ended = active & (nxt.done > 0)
-            score = jnp.where(ended, nxt.info["episode_score"], score)
-            length = length + active.astype(jnp.int32)
-            return t + 1, nxt, active & ~ended, ret, score, length, key
+            action = self.agent.act(params, obs, key, deterministic=True)
+            return jax.vmap(self.env.step)(states, action), carry
 
-        init = (
-            jnp.zeros((), jnp.int32), eval_states, jnp.ones((e,), bool), zeros, zeros,
-            jnp.zeros((e,), jnp.int32), key,
-        )  # fmt: skip
-        _, _, _, ret, score, length, _ = jax.lax.while_loop(cond, body, init)
-        return {"return": ret, "score": score, "length": length}
+        return (lambda states: ()), step
 
 
 def make_trainer(config: FlatSACConfig, compiler_options: dict | None = None) -> FlatSACTrainer:

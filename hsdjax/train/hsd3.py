@@ -75,6 +75,7 @@ from hsdjax.train.config_checks import (
     with_overrides,
 )
 from hsdjax.train.single_run import EVAL_SEED, SingleRunTrainer
+from hsdjax.train.single_run import nan_to_zero as _nan_to_zero
 
 Array = jax.Array
 
@@ -347,10 +348,6 @@ def _where(cond: Array, on_true: Any, on_false: Any) -> Any:
         return jnp.where(c, a, b)
 
     return jax.tree.map(pick, on_true, on_false)
-
-
-def _nan_to_zero(x: Array) -> Array:
-    return jnp.where(jnp.isfinite(x), x, 0.0)
 
 
 def _reward_to_go_weights(gamma: float, c: int) -> np.ndarray:
@@ -661,42 +658,30 @@ class HSD3Trainer(SingleRunTrainer):
         best = jax.nn.one_hot(best, self.agent.num_subsets, dtype=jnp.float32)
         return jnp.where(ts.agent.uniform > 0, best, ts.agent.allowed)
 
-    def evaluate_from(self, ts: HSD3TrainState, states: envs_lib.State, key: Array) -> dict:
-        """Deterministic episodes of the run `ts` from `states` (one per environment):
-        per-episode `return`, `score` (info["episode_score"] at the episode's end), `length`
-        and the goal space `subset` chosen first."""
+    def greedy_policy(self, ts: HSD3TrainState):
+        """The deterministic hierarchy: where an option ended, pi_f's most likely goal space
+        among `eval_allowed` and pi_g's mean goal; then one deterministic skill step. It carries
+        the current option."""
         policy_params, skill_params = ts.agent.policy_params, ts.skill_params
         allowed = self.eval_allowed(ts)
-        e = states.reset.shape[0]
-        option = self.empty_option(states)
-        zeros = jnp.zeros((e,), jnp.float32)
 
-        def cond(carry):
-            t, _, _, active, *_ = carry
-            return (t < self.episode_length) & jnp.any(active)
-
-        def body(carry):
-            t, states, option, active, ret, score, length, key = carry
-            key, k = jax.random.split(key)
+        def step(states, option, key):
             hl = hier.high_level_observation(states.obs)
-            subset, goal = self.agent.act(policy_params, hl, k, True, allowed, uniform=0.0)
+            subset, goal = self.agent.act(policy_params, hl, key, True, allowed, uniform=0.0)
             nxt, option, _, end = self._control_step(skill_params, states, option, subset, goal)
-            option = option.replace(step=jnp.where(end, 0, option.step + 1))
-            ret = ret + jnp.where(active, _nan_to_zero(nxt.reward), 0.0)
-            ended = active & (nxt.done > 0)
-            score = jnp.where(ended, nxt.info["episode_score"], score)
-            length = length + active.astype(jnp.int32)
-            return t + 1, nxt, option, active & ~ended, ret, score, length, key
+            return nxt, option.replace(step=jnp.where(end, 0, option.step + 1))
 
-        init = (
-            jnp.zeros((), jnp.int32), states, option, jnp.ones((e,), bool), zeros, zeros,
-            jnp.zeros((e,), jnp.int32), key,
-        )  # fmt: skip
-        _, _, _, _, ret, score, length, _ = jax.lax.while_loop(cond, body, init)
+        return self.empty_option, step
+
+    def evaluate_from(self, ts: HSD3TrainState, states: envs_lib.State, key: Array) -> dict:
+        """`SingleRunTrainer.evaluate_from` (per-episode `return`, `score`, `length`) and the
+        goal space `subset` chosen first."""
+        out = super().evaluate_from(ts, states, key)
         first, _ = self.agent.act(
-            policy_params, hier.high_level_observation(states.obs), key, True, allowed, 0.0
-        )
-        return {"return": ret, "score": score, "length": length, "subset": first}
+            ts.agent.policy_params, hier.high_level_observation(states.obs), key, True,
+            self.eval_allowed(ts), 0.0,
+        )  # fmt: skip
+        return {**out, "subset": first}
 
 
 def check_skill(skill: Skill, env: envs_lib.RobotEnv, robot: str) -> None:
