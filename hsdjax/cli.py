@@ -10,6 +10,7 @@
     hsdjax pipeline --robot walker --out runs/pipeline       # pre-train, train, report
     hsdjax render --robot walker --task hurdles --out walker_hurdles.mp4   # or .gif, .png (strip)
     hsdjax render --overview --robot walker --out docs/tasks_walker.png    # every task, one grid
+    hsdjax render --run runs/hurdles-hsd3 --episode 3 --out ep3.mp4  # a trained run's evaluation
 
 Every field of the pre-training and the high-level configurations is an option (`--batch-size`,
 `--num-envs`, ...); environment hyper-parameters go through `--env NAME=VALUE`. `pretrain` and
@@ -240,24 +241,81 @@ def cmd_render(args) -> int:
     from hsdjax import render
 
     try:
+        if args.run is not None:
+            return _render_run(args)
+        for name in ("run_index", "episode", "skills"):
+            if getattr(args, name) not in (None, 0):
+                raise ValueError(f"--{name.replace('_', '-')} goes with --run DIR")
+        robot = args.robot or "walker"
         if args.overview:
             if args.task is not None:
                 raise SystemExit("hsdjax render: --overview draws every task; drop --task")
             if Path(args.out).suffix and Path(args.out).suffix.lower() != ".png":
                 raise ValueError(f"--overview writes a .png or a directory, not {args.out!r}")
-            result = render.overview(args.robot, args.out, width=args.width, height=args.height,
+            result = render.overview(robot, args.out, width=args.width, height=args.height,
                                      seed=args.seed)  # fmt: skip
             for task, error in result["failed"].items():
                 print(f"skipped {task}: {error}", file=sys.stderr)
             print(result["grid"])
             return 0
         render.check_output(args.out)
-        path = render.render_video(args.robot, args.task or "hurdles", args.out, steps=args.steps,
+        steps = 200 if args.steps is None else args.steps
+        path = render.render_video(robot, args.task or "hurdles", args.out, steps=steps,
                                    seed=args.seed, width=args.width, height=args.height,
                                    camera=args.camera)  # fmt: skip
     except render.RenderError as e:  # no OpenGL backend or video writer here
         raise SystemExit(f"hsdjax render: {e}") from None
     print(path)
+    return 0
+
+
+def _render_run(args) -> int:
+    """`hsdjax render --run DIR`: a task run's evaluation episode or a skill's pre-training."""
+    import jax
+
+    from hsdjax import render
+    from hsdjax.train import playback
+    from hsdjax.train.checkpoint import SKILL_FILE, has_checkpoint, load_skill
+    from hsdjax.train.compiled import FAST_COMPILE
+
+    if args.overview:
+        raise ValueError("--overview draws the tasks after reset; drop it with --run")
+    for name in ("robot", "task"):
+        if getattr(args, name) is not None:
+            raise ValueError(f"--{name} comes from the run in {args.run}; drop it")
+    render.check_output(args.out)
+    render.check_size(width=args.width, height=args.height)
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps {args.steps} must be >= 1")
+    run_dir = Path(args.run)
+    if not run_dir.is_dir():
+        raise ValueError(f"--run {run_dir}: no such directory")
+    skill_dir = run_dir if (run_dir / SKILL_FILE).is_file() else run_dir / "skill"
+    # One short program compiled once: on a CPU, XLA's cheap optimization halves the compile.
+    options = FAST_COMPILE if jax.default_backend() == "cpu" else None
+    if has_checkpoint(run_dir) and not (skill_dir / SKILL_FILE).is_file():
+        run = playback.load_run(run_dir, skill=args.skills, compiler_options=options)
+        episode = playback.record_episode(run, args.run_index, args.episode)
+        env = run.env
+    elif (skill_dir / SKILL_FILE).is_file():
+        if args.run_index or args.episode or args.skills:
+            raise ValueError(f"{run_dir} holds a skill: --run-index, --episode and --skills "
+                             "are for task runs")  # fmt: skip
+        render.check_seed(args.seed)
+        steps = 200 if args.steps is None else args.steps
+        env, episode = playback.record_skill(load_skill(skill_dir), steps, args.seed)
+    else:
+        raise ValueError(f"{run_dir} holds neither a task run's checkpoint nor a skill "
+                         f"({SKILL_FILE} in it or in its skill/)")  # fmt: skip
+    shown = episode.length if args.steps is None else min(args.steps, episode.length)
+    traj = jax.tree.map(lambda x: x[: shown + 1], episode.trajectory)
+    frames = render.render_frames(env, traj, args.width, args.height, camera=args.camera)
+    if args.caption:
+        frames = render.caption(frames, playback.captions(episode)[: shown + 1])
+    path = render.save(frames, args.out, fps=episode.fps)
+    print(f"{episode.description}: return {episode.episode_return:g}, score "
+          f"{episode.score:g}, {episode.length} steps"
+          f"{'' if episode.ended else ' (not ended)'}; rendered {shown} -> {path}")  # fmt: skip
     return 0
 
 
@@ -389,15 +447,32 @@ def _add_rollout(p: argparse.ArgumentParser) -> dict:
 def _add_render(p: argparse.ArgumentParser) -> dict:
     from hsdjax.envs import TASKS
 
-    _robot_option(p)
+    p.add_argument("--robot", default=None, choices=["walker", "humanoid"],
+                   help="robot (default walker; a --run's own)")  # fmt: skip
     p.add_argument("--task", default=None, choices=list(TASKS),
-                   help="the task to roll out (default hurdles)")  # fmt: skip
+                   help="the task to roll out (default hurdles; a --run's own)")  # fmt: skip
     p.add_argument("--out", required=True,
                    help=".mp4 / .gif (video) or .png (a strip of frames); with "
                    "--overview a .png grid or a directory")  # fmt: skip
     p.add_argument("--overview", action="store_true",
                    help="each benchmark task after reset, wide shot, one grid")  # fmt: skip
-    p.add_argument("--steps", type=int, default=200, help="control steps to render")
+    p.add_argument("--run", default=None, metavar="DIR",
+                   help="a trained run instead of random actions: a task run (hsdjax train) "
+                   "plays evaluation episode --episode of its run --run-index from its last "
+                   "checkpoint, exactly as evaluated; a pre-training run (or a skill "
+                   "directory) plays its skill pursuing the pre-training goals")  # fmt: skip
+    p.add_argument("--run-index", type=int, default=0,
+                   help="which of the run's vmapped runs (--seeds, SD*'s goal spaces; in "
+                   "config.json's order)")  # fmt: skip
+    p.add_argument("--episode", type=int, default=0,
+                   help="which evaluation episode (0 .. eval_episodes - 1)")  # fmt: skip
+    p.add_argument("--skills", default=None,
+                   help="with --run: the skill directory, where the run's has moved")  # fmt: skip
+    p.add_argument("--caption", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --run: label frames with step, return and goal space")  # fmt: skip
+    p.add_argument("--steps", type=int, default=None,
+                   help="control steps to render (default 200; a task run's episode: all of "
+                   "it)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the course and actions")
     p.add_argument("--width", type=int, default=480, help="frame width in pixels")
     p.add_argument("--height", type=int, default=320, help="frame height in pixels")
@@ -440,9 +515,9 @@ COMMANDS = {
     "plot": ("draw a run's learning curves to PNG", None, _add_plot, cmd_plot),
     "rollout": ("random-action rollout of the pre-training env", None, _add_rollout,
                 cmd_rollout),
-    "render": ("render a random-action rollout or a task overview",
+    "render": ("render a trained run, a random-action rollout or a task overview",
                "Headless rendering (EGL, else OSMesa; or set MUJOCO_GL). Random actions in "
-               "[-1, 1].", _add_render, cmd_render),
+               "[-1, 1] unless --run names a trained run.", _add_render, cmd_render),
 }  # fmt: skip
 
 

@@ -580,6 +580,13 @@ def _label(image: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(im)
 
 
+def caption(frames: np.ndarray, texts: Sequence[str]) -> np.ndarray:
+    """Each frame with its line of text in the top-left corner (white on black)."""
+    if len(texts) != len(frames):
+        raise ValueError(f"{len(texts)} captions for {len(frames)} frames")
+    return np.stack([_label(f, t) for f, t in zip(frames, texts, strict=True)])
+
+
 def grid(images: Sequence[np.ndarray], columns: int = 4) -> np.ndarray:
     """Equal-sized images in rows of `columns`, black where the last row is short."""
     h, w, _ = images[0].shape

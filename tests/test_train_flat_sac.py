@@ -365,3 +365,70 @@ def test_resume_without_restoring_a_part_ends_elsewhere(multi, tmp_path, monkeyp
                             multirun=result.multirun)  # fmt: skip
     differing = _differing(result.state, rest.state)
     assert any(p.startswith(".agent") for p in differing), differing
+
+
+# -- playback (hsdjax render --run) --------------------------------------------------------------
+
+
+@pytest.mark.usefixtures("compilation_cache")  # the CLI's programs are the test's
+def test_playback_replays_the_evaluated_episodes(multi, tmp_path, capsys):
+    from hsdjax import render
+    from hsdjax.cli import main
+    from hsdjax.train import playback
+
+    result, out = multi
+    final = json.loads((out / "final_evaluation.json").read_text())
+    run = playback.load_run(out, compiler_options=FAST_COMPILE)  # from disk alone
+    assert run.iteration == result.config.run.iterations and run.runs == result.config.runs()
+    assert _differing(result.state, run.state) == []
+    e = result.config.run.eval_episodes
+    lengths = np.zeros((2, e), int)
+    qpos = {}
+    for r in range(2):
+        for i in range(e):
+            ep = playback.record_episode(run, r, i)
+            qpos[r, i] = ep.trajectory.qpos
+            # The evaluation's own numbers: the recorded episode is the one it scored.
+            assert ep.length == result.evaluation["length"][r, i]
+            assert ep.episode_return == final["return"][r][i] and ep.score == final["score"][r][i]
+            assert ep.ended and len(ep.rewards) == ep.length and len(ep.trajectory) == ep.length + 1
+            np.testing.assert_allclose(
+                ep.trajectory.qpos[0], run.multirun._eval_states.data.qpos[i]
+            )
+            lengths[r, i] = ep.length
+    assert np.all(lengths >= 1) and np.all(lengths <= EPISODE)
+    # Each run acts with its own parameters: the same start, other motions.
+    assert not np.allclose(qpos[0, 0], qpos[1, 0]) and not np.allclose(qpos[0, 1], qpos[1, 1])
+    for kwargs, match in [
+        (dict(run_index=2), r"run_index=2 must be one of 0..1 \(2 runs in"),
+        (dict(episode=-1), rf"episode=-1 must be one of 0..{e - 1} \({e} evaluation episodes"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            playback.record_episode(run, **kwargs)
+    with pytest.raises(ValueError, match="no checkpoint in"):
+        playback.load_run(tmp_path)
+
+    # The command line, on the shortest episode.
+    r, i = np.unravel_index(np.argmin(lengths), lengths.shape)
+    try:
+        render.make_renderer(mujoco_tiny(), 8, 8).close()
+    except render.RenderError as err:
+        pytest.skip(f"no OpenGL backend for headless rendering: {err}")
+    png = tmp_path / "fall.png"
+    args = ["render", "--run", str(out), "--run-index", str(r), "--episode", str(i),
+            "--out", str(png), "--width", "64", "--height", "48"]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert f"run {r} (seed {r}), evaluation episode {i}" in printed
+    assert f"return {final['return'][r][i]:g}" in printed and f"{lengths[r, i]} steps" in printed
+    from PIL import Image
+
+    assert Image.open(png).size == (64 * 6, 48)
+    with pytest.raises(SystemExit, match="--task comes from the run"):
+        main([*args, "--task", "stairs"])
+
+
+def mujoco_tiny():
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")

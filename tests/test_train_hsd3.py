@@ -376,3 +376,29 @@ def test_make_train_returns_the_three_pieces(skill_dir):
     assert names == ("init", "chunk", "evaluate")
     trainer = make_trainer(preset("smoke"), skill)
     assert trainer.obs_size == 3 + trainer.env.spec.proprio_size  # hurdles S^+ is 3 numbers
+
+
+def test_playback_replays_the_evaluation_and_names_the_options(multi):
+    # A run loaded from its directory alone replays its evaluation episodes (the numbers of
+    # final_evaluation.json), and labels each step with the goal space of the option it
+    # executes: pi_f chooses every c steps (and when an episode starts), so labels change only
+    # there, and the first is the evaluation's recorded first choice.
+    from hsdjax.train import playback
+
+    result, out = multi
+    final = json.loads((out / "final_evaluation.json").read_text())
+    run = playback.load_run(out, compiler_options=FAST_COMPILE)
+    c, names = result.config.run.interval, gs.subset_names(WALKER)
+    for r in range(2):
+        for i in range(result.config.run.eval_episodes):
+            ep = playback.record_episode(run, r, i)
+            assert ep.length == result.evaluation["length"][r, i]
+            assert ep.episode_return == final["return"][r][i] and ep.score == final["score"][r][i]
+            assert len(ep.goal_spaces) == ep.length and set(ep.goal_spaces) <= set(names)
+            assert ep.goal_spaces[0] == names[result.evaluation["subset"][r, i]]
+            for t in range(1, ep.length):
+                if t % c:
+                    assert ep.goal_spaces[t] == ep.goal_spaces[t - 1], (t, ep.goal_spaces)
+            lines = playback.captions(ep)
+            assert len(lines) == ep.length + 1 and lines[0].startswith("step 0  return 0")
+            assert f"goal space {ep.goal_spaces[-1]}" in lines[-1]

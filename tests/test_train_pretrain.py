@@ -654,3 +654,20 @@ def test_cached_resets_are_refreshed_with_fewer_steps_per_iteration_than_refresh
     for before, after in zip(starts, starts[1:], strict=False):
         fresh_rows = [not np.allclose(a, b) for a, b in zip(after, before, strict=True)]
         assert sum(fresh_rows) >= 1, fresh_rows
+
+
+def test_skill_playback_follows_the_pretraining_goals(smoke):
+    # `hsdjax render --run` on a pre-training run: the exported skill in the environment it was
+    # trained in, pursuing that environment's goals.
+    from hsdjax.train import playback
+
+    _, _, out = smoke
+    skill = load_skill(out / "skill")
+    env, ep = playback.record_skill(skill, steps=8, seed=3)
+    assert env.spec.task == "pretrain" and env.config == smoke[0].trainer.env.config
+    assert len(ep.trajectory) == 9 and ep.length == 8 and len(ep.goal_spaces) == 8
+    assert set(ep.goal_spaces) <= set(gs.subset_names(skill.goal_space))
+    assert np.all(np.isfinite(ep.rewards)) and ep.episode_return == pytest.approx(ep.rewards.sum())
+    assert 0 <= ep.score <= 8 and "goals reached in 8 steps" in ep.description
+    with pytest.raises(ValueError, match="steps=0 must be a positive integer"):
+        playback.record_skill(skill, steps=0)
