@@ -12,12 +12,13 @@ by row), then take T steps. Every scenario below is a row of that one batch:
   row 5: untouched reset                                               -> observations vs course
   row 7 (most tasks): two steps before the time limit                 -> done, not terminal
 
-CI time: of the Humanoid's task programs (about 30 s of compilation each on a CPU) Hurdles,
-GoalWall and PoleBalance run by default; the other four (and the Humanoid's contact-cap test on
-Stairs, 30-45 s of compilation) run with HSDJAX_TEST_ALL_TASKS=1. Their task code is shared with
-the Walker's, which runs always, and with the Humanoid's Hurdles (the obstacle line, the corridor
-walls); what is the Humanoid's own (PoleBalance's ball joint, GoalWall's ball free in 3D) always
-runs. Their Humanoid course ranges are checked in `test_course_randomization`.
+CI time: of the Humanoid's task programs (60-80 s of compilation each on a 2-core CPU under
+the suite's two workers) GoalWall and PoleBalance run by default; the five obstacle courses (and
+the Humanoid's contact-cap test on Stairs) run with HSDJAX_TEST_ALL_TASKS=1. Their task code is
+the Walker's, which runs always; what is the Humanoid's own (PoleBalance's ball joint, GoalWall's
+ball free in 3D) always runs. Their Humanoid course ranges are checked in
+`test_course_randomization`, the back wall of their corridor with MuJoCo C in
+`test_back_wall_stops_the_robot_walking_backwards`.
 
 Obstacle scenarios lift the robot 0.3 m and make the course harmless (low hurdles, high bars)
 so that no contact interferes with the scripted motion. Expected values come from the appendix
@@ -45,7 +46,7 @@ B, T = 8, 3
 
 
 ALL_TASKS = bool(os.environ.get("HSDJAX_TEST_ALL_TASKS"))
-OPT_IN = {("humanoid", t) for t in ("limbo", "hurdles_limbo", "stairs", "gaps")}
+OPT_IN = {("humanoid", t) for t in ("hurdles", "limbo", "hurdles_limbo", "stairs", "gaps")}
 
 
 def _marks(robot, task):

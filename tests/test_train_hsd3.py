@@ -379,15 +379,17 @@ def test_make_train_returns_the_three_pieces(skill_dir):
 
 
 def test_playback_replays_the_evaluation_and_names_the_options(multi):
-    # A run loaded from its directory alone replays its evaluation episodes (the numbers of
-    # final_evaluation.json), and labels each step with the goal space of the option it
-    # executes: pi_f chooses every c steps (and when an episode starts), so labels change only
-    # there, and the first is the evaluation's recorded first choice.
+    # The replay of the run's evaluation episodes has their numbers (final_evaluation.json),
+    # and labels each step with the goal space of the option it executes: pi_f chooses every c
+    # steps (and when an episode starts), so labels change only there, and the first is the
+    # evaluation's recorded first choice. (Loading a run from its directory alone is tested
+    # with flat SAC's; here the fixture's own programs and evaluation states serve.)
     from hsdjax.train import playback
 
     result, out = multi
     final = json.loads((out / "final_evaluation.json").read_text())
-    run = playback.load_run(out, compiler_options=FAST_COMPILE)
+    iteration = result.config.run.iterations
+    run = playback.LoadedRun(out, result.config, result.multirun, result.state, iteration)
     c, names = result.config.run.interval, gs.subset_names(WALKER)
     for r in range(2):
         for i in range(result.config.run.eval_episodes):

@@ -33,7 +33,7 @@ import numpy as np
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream
-from hsdjax.train.checkpoint import Checkpointer, Skill, has_checkpoint
+from hsdjax.train.checkpoint import Checkpointer, Skill, has_checkpoint, skill_directory
 from hsdjax.train.pretrain import policy_input
 from hsdjax.train.single_run import EVAL_SEED
 
@@ -100,7 +100,7 @@ def load_run(
             )
         config = downstream.DownstreamConfig.from_json(saved)
         if skill is not None:
-            config = dataclasses.replace(config, skill=str(downstream.skill_directory(skill)))
+            config = dataclasses.replace(config, skill=str(skill_directory(skill)))
         if config.skill is not None and not Path(config.skill).is_dir():
             raise ValueError(
                 f"the run's skill directory {config.skill} does not exist (moved?): pass the "
@@ -125,7 +125,9 @@ def _check_index(name: str, value: int, count: int, what: str) -> None:
 
 def record_episode(run: LoadedRun, run_index: int = 0, episode: int = 0) -> Episode:
     """Evaluation episode `episode` of run `run_index` (`run.runs` lists them), replayed with the
-    run's deterministic policy until it ends (at most the episode length)."""
+    run's deterministic policy until it ends (at most the episode length), with the key of an
+    evaluation at the checkpoint's iteration (the run's last evaluation when it checkpointed
+    at its end, the default)."""
     from hsdjax import render
 
     mr, trainer = run.multirun, run.multirun.trainer
