@@ -459,7 +459,7 @@ def _add_render(p: argparse.ArgumentParser) -> dict:
     p.add_argument("--run", default=None, metavar="DIR",
                    help="a trained run instead of random actions: a task run (hsdjax train) "
                    "plays evaluation episode --episode of its run --run-index from its last "
-                   "checkpoint, exactly as evaluated; a pre-training run (or a skill "
+                   "checkpoint, as its evaluation played it; a pre-training run (or a skill "
                    "directory) plays its skill pursuing the pre-training goals")  # fmt: skip
     p.add_argument("--run-index", type=int, default=0,
                    help="which of the run's vmapped runs (--seeds, SD*'s goal spaces; in "
@@ -473,7 +473,9 @@ def _add_render(p: argparse.ArgumentParser) -> dict:
     p.add_argument("--steps", type=int, default=None,
                    help="control steps to render (default 200; a task run's episode: all of "
                    "it)")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the course and actions")
+    p.add_argument("--seed", type=int, default=0,
+                   help="PRNG seed of the course and actions (with --run: of a skill's goals; "
+                   "a task run's evaluation episodes are fixed)")  # fmt: skip
     p.add_argument("--width", type=int, default=480, help="frame width in pixels")
     p.add_argument("--height", type=int, default=320, help="frame height in pixels")
     p.add_argument(
