@@ -1,5 +1,6 @@
 """Training: skill pre-training (`pretrain`), its presets, checkpoints and run logging; every
-high-level method on the tasks (`train(make_config(...))`, `hsdjax.train.downstream`).
+high-level method on the tasks (`train(make_config(...))`, `hsdjax.train.downstream`); playing
+back a trained run or skill from its directory (`hsdjax.train.playback`).
 
 `pretrain` here is the function; the module is `sys.modules["hsdjax.train.pretrain"]`
 (`from hsdjax.train.pretrain import ...` works as usual).
