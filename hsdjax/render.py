@@ -202,12 +202,16 @@ def as_trajectory(env, states) -> Trajectory:
     return jax.device_get(traj)
 
 
-def rollout(env, key: jax.Array, steps: int, policy: Callable | None = None) -> Trajectory:
+def rollout(
+    env, key: jax.Array, steps: int, policy: Callable | None = None, keep: Callable | None = None
+) -> Trajectory | tuple[Trajectory, Any]:
     """`steps` control steps of one environment from `env.reset`, in one jitted scan.
 
     Actions are uniform in [-1, 1] unless `policy(obs, key) -> action` is given (a traceable
     function of the `Observation` the environment returns). Returns the `Trajectory` of the
     initial state and of every step (T = steps + 1); episodes that end reset inside `env.step`.
+    With `keep(state) -> pytree`, returns (the Trajectory, `keep` of the State after every step,
+    leading axis steps), e.g. rewards or info to caption the frames with.
     """
     if steps < 0:
         raise ValueError(f"steps={steps} must be >= 0")
@@ -225,11 +229,12 @@ def rollout(env, key: jax.Array, steps: int, policy: Callable | None = None) -> 
 
         def body(s, k):
             s = env.step(s, act(s.obs, k))
-            return s, record(env, s)
+            return s, (record(env, s), None if keep is None else keep(s))
 
-        _, traj = jax.lax.scan(body, s0, jax.random.split(k_act, steps))
+        _, (traj, kept) = jax.lax.scan(body, s0, jax.random.split(k_act, steps))
         first = jax.tree.map(lambda x: x[None], record(env, s0))
-        return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, traj)
+        traj = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, traj)
+        return traj if keep is None else (traj, kept)
 
     return jax.device_get(run(k_reset, k_act))
 

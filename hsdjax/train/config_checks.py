@@ -5,10 +5,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 from hsdjax.seeds import check_seed  # noqa: F401 (re-exported: the configurations import it here)
 
 DTYPES = ("float32", "bfloat16")
+
+
+def overrides_from_json(overrides: dict) -> tuple[tuple[str, Any], ...]:
+    """Environment overrides as a config holds them, from the dict `to_json` wrote (in its
+    order; JSON turned tuple values, e.g. hurdles' spacing, into lists)."""
+    return tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items())
 
 
 def check_choice(kind: str, value, valid) -> None:

@@ -58,7 +58,13 @@ from hsdjax.train.checkpoint import (
     skill_directory,
 )
 from hsdjax.train.compiled import CompiledCalls
-from hsdjax.train.config_checks import check_choice, check_ints, check_seed, check_time_budget
+from hsdjax.train.config_checks import (
+    check_choice,
+    check_ints,
+    check_seed,
+    check_time_budget,
+    overrides_from_json,
+)
 
 METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
 SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
@@ -164,11 +170,7 @@ class DownstreamConfig:
         cls = flat_sac.FlatSACConfig if method == "sac" else hsd3_train.HSD3TrainConfig
         run = dict(d["run"])
         run.pop("interval", None)  # HSD3TrainConfig.to_json adds c, derived from the fields
-        # JSON made the overrides a dict (in their order) and tuples lists (hurdles' spacing).
-        overrides = run.get("env_overrides", {})
-        run["env_overrides"] = tuple(
-            (k, tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()
-        )  # fmt: skip
+        run["env_overrides"] = overrides_from_json(run.get("env_overrides", {}))
         valid = {f.name for f in dataclasses.fields(cls)}
         if unknown := sorted(set(run) - valid):
             raise ValueError(f"unknown run config field(s) {unknown}; valid: {sorted(valid)}")

@@ -34,6 +34,7 @@ from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream
 from hsdjax.train.checkpoint import Checkpointer, Skill, has_checkpoint, skill_directory
+from hsdjax.train.config_checks import overrides_from_json
 from hsdjax.train.pretrain import policy_input
 from hsdjax.train.single_run import EVAL_SEED
 
@@ -183,24 +184,12 @@ def record_skill(skill: Skill, steps: int, seed: int = 0) -> tuple[envs_lib.Robo
     if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
         raise ValueError(f"steps={steps!r} must be a positive integer")
     robot = skill.config["robot"]
-    env_config = {k: (tuple(v) if isinstance(v, list) else v)
-                  for k, v in skill.config.get("env_config", {}).items()}  # fmt: skip
+    env_config = dict(overrides_from_json(skill.config.get("env_config", {})))
     env = envs_lib.make(robot, "pretrain", **env_config)
-
-    @jax.jit
-    def run(key):
-        s0 = env.reset(key)
-
-        def body(s, _):
-            s = env.step(s, skill.act(policy_input(s.obs)))
-            return s, (render.record(env, s), s.reward, s.info["reached"], s.info["goal_space"])
-
-        _, (traj, reward, reached, space) = jax.lax.scan(body, s0, None, length=steps)
-        first = jax.tree.map(lambda x: x[None], render.record(env, s0))
-        traj = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, traj)
-        return traj, reward, reached, space
-
-    traj, reward, reached, space = jax.device_get(run(jax.random.PRNGKey(seed)))
+    traj, (reward, reached, space) = render.rollout(
+        env, jax.random.PRNGKey(seed), steps, lambda obs, _: skill.act(policy_input(obs)),
+        keep=lambda s: (s.reward, s.info["reached"], s.info["goal_space"]),
+    )  # fmt: skip
     names = gs.subset_names(env.spec.goal_space)
     rewards = np.asarray(reward, np.float64)
     return env, Episode(

@@ -89,12 +89,11 @@ class SingleRunTrainer(CompiledCalls):
     ) -> dict[str, Any]:
         """The evaluation of `evaluate_from`, step for step (the same batch, keys and policy
         steps; compiled on its own, so XLA may round differently in the last bits), for `steps`
-        control steps without stopping. Of environment
-        `episode` it keeps `record(its State)` at the start and after every step (`record`,
-        leading axis steps + 1), and per step its `reward`, `done`, `score` and `carry` (the
-        policy's carry after the step; HSD-3: the option that step executed). Its episode is
-        the steps up to the first done; later steps belong to the next one (the environment
-        resets itself)."""
+        control steps without stopping. Of environment `episode` it keeps `record(its State)`
+        at the start and after every step (`record`, leading axis steps + 1), and per step its
+        `reward`, `done`, `score` and `carry` (the policy's carry after the step; HSD-3: the
+        option that step executed). Its episode is the steps up to the first done; later steps
+        belong to the next one (the environment resets itself)."""
         init, step = self.greedy_policy(state)
         pick = lambda s: jax.tree.map(lambda x: x[episode], s)  # noqa: E731
 
