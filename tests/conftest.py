@@ -67,6 +67,19 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.module.__name__.rsplit(".", 1)[-1], len(rank)))
 
 
+def skip_without_gl() -> None:
+    """Skips the calling test where no OpenGL backend renders headless (hsdjax.render)."""
+    import mujoco
+
+    from hsdjax import render
+
+    try:
+        tiny = mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")
+        render.make_renderer(tiny, 8, 8).close()
+    except render.RenderError as e:
+        pytest.skip(f"no OpenGL backend for headless rendering: {e}")
+
+
 _CACHE_OPTIONS = (
     "jax_compilation_cache_dir",
     "jax_persistent_cache_min_compile_time_secs",

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import jax
-import mujoco
 import numpy as np
 import pytest
+from conftest import skip_without_gl
 from PIL import Image
 
 from hsdjax import envs, render
@@ -23,11 +23,7 @@ def red(frames: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def walker_hurdles():
-    try:
-        tiny = mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")
-        render.make_renderer(tiny, 8, 8).close()
-    except render.RenderError as e:
-        pytest.skip(f"no OpenGL backend for headless rendering: {e}")
+    skip_without_gl()
     env = envs.make("walker", "hurdles", num_obstacles=8)
     traj = render.rollout(env, jax.random.PRNGKey(0), 3)
     # Hurdles in front of the torso (x ~ 0), all within the side view (x in about [-2.4, 2.4]):

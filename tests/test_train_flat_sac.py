@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import skip_without_gl
 
 from hsdjax.robots import get_robot
 from hsdjax.train import downstream
@@ -372,7 +373,6 @@ def test_resume_without_restoring_a_part_ends_elsewhere(multi, tmp_path, monkeyp
 
 @pytest.mark.usefixtures("compilation_cache")  # the CLI's programs are the test's
 def test_playback_replays_the_evaluated_episodes(multi, tmp_path, capsys):
-    from hsdjax import render
     from hsdjax.cli import main
     from hsdjax.train import playback
 
@@ -410,11 +410,8 @@ def test_playback_replays_the_evaluated_episodes(multi, tmp_path, capsys):
 
     # The command line, on the shortest episode.
     r, i = np.unravel_index(np.argmin(lengths), lengths.shape)
-    try:
-        render.make_renderer(mujoco_tiny(), 8, 8).close()
-    except render.RenderError as err:
-        pytest.skip(f"no OpenGL backend for headless rendering: {err}")
-    png = tmp_path / "fall.png"
+    skip_without_gl()
+    png = tmp_path / "episode.png"
     args = ["render", "--run", str(out), "--run-index", str(r), "--episode", str(i),
             "--out", str(png), "--width", "64", "--height", "48"]  # fmt: skip
     assert main(args) == 0
@@ -426,9 +423,3 @@ def test_playback_replays_the_evaluated_episodes(multi, tmp_path, capsys):
     assert Image.open(png).size == (64 * 6, 48)
     with pytest.raises(SystemExit, match="--task comes from the run"):
         main([*args, "--task", "stairs"])
-
-
-def mujoco_tiny():
-    import mujoco
-
-    return mujoco.MjModel.from_xml_string("<mujoco><worldbody/></mujoco>")
