@@ -590,6 +590,11 @@ def test_exports():
             config = preset(robot, name)
             assert config.preset == name
             assert SkillPretrainConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    # Overrides come back in their order (not sorted) and tuple values as tuples (JSON wrote
+    # lists), so the config compares equal.
+    overrides = (("horizon", 8), ("subsets", (0, 3)), ("ctrl_cost", 0.01))
+    config = preset("walker", "smoke", env_overrides=overrides)
+    assert SkillPretrainConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
 
 
 # -- the run logger ----------------------------------------------------------------------------

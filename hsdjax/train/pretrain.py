@@ -44,6 +44,7 @@ from hsdjax.train.config_checks import (
     check_ints,
     check_seed,
     check_time_budget,
+    overrides_from_json,
     with_overrides,
 )
 from hsdjax.train.single_run import EVAL_SEED  # the same evaluation seeds as every method
@@ -148,8 +149,9 @@ class SkillPretrainConfig:
 
     @staticmethod
     def from_json(d: dict) -> SkillPretrainConfig:
+        """The configuration `to_json` wrote (a run's config.json or checkpoint config)."""
         d = dict(d)
-        d["env_overrides"] = tuple(sorted(d.get("env_overrides", {}).items()))
+        d["env_overrides"] = overrides_from_json(d.get("env_overrides", {}))
         valid = {f.name for f in dataclasses.fields(SkillPretrainConfig)}
         unknown = sorted(set(d) - valid)
         if unknown:
