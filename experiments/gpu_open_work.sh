@@ -11,31 +11,35 @@
 #     > /tmp/open_work.log 2>&1 &); while sleep 30; do tar czf $OUT/t.tgz -C /tmp \
 #     --exclude=checkpoints open_work open_work.log && mv $OUT/t.tgz $OUT/open_work.tgz; \
 #     grep -q "all done" /tmp/open_work.log && break; done
-# Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has), in
-# the order that fits the most open evidence into one 30-minute session (~25 usable minutes):
-#   1. Issue 5: HSD-3 against SAC on Walker Hurdles, Stairs and PoleBalance, 3 seeds each, with
-#      the committed CPU skill, STUDY_MIN (default 7) minutes per run, all six at once (study/).
-#   2. Issue 4: every task against floor-only at 1,024 and 16,384 environments (ENVS), one robot
-#      at one batch size per command (8 programs compiling at once: 16 did not finish in 200 s),
-#      ~3 min per row (bench/).
-#   3. Issue 5: high-level samples/s with 1, 3 and 9 vmapped seeds at Table 5's one update per
-#      sample, and 9 seeds at a quarter of that (bench/).
-#   4. Issue 4: 4,096 environments again (RETIME_ENVS; the target's size: the corridor walls,
-#      the Stairs/Gaps pools and the cached-reset refresh changed after its last timing).
-# PARTS picks and orders them (default "study rows highlevel retime"): a call with too little
-# device time left for the 8-minute study can run PARTS="rows" alone.
-# ROBOTS, ENVS, HL_ARGS and TASK_ARGS shrink it for a check on a CPU, e.g. STUDY_MIN=1
-# TRAIN_PRESET=smoke HL_ARGS="--preset smoke --iterations 2 --skill-hidden 32" ROBOTS=walker
-# ENVS=8 TASK_ARGS="--tasks hurdles --jobs 2 --steps 4 --repeats 1".
+# Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has). The
+# session of 2026-12-22 (one H100, commit d9f0a2e) ran the first four parts below in 28 minutes
+# and committed them; what is still open comes first in the default order:
+#   retime: the tasks at 4,096 environments (RETIME_ENVS) for RETIME_ROBOTS (default humanoid:
+#      the Walker's were re-timed on 2026-12-22, the Humanoid's 4,096 row was cut off), ~5 min.
+#   study: HSD-3 against SAC on Walker Hurdles, Stairs and PoleBalance, 3 seeds each, with the
+#      committed CPU skill, STUDY_MIN (default 15) minutes per run, all six at once (study/);
+#      7-minute runs reached 32k-96k samples per seed.
+#   rows: every task against floor-only at 1,024 and 16,384 environments (ENVS), one robot at
+#      one batch size per command (8 programs compiling at once: 16 did not finish in 200 s),
+#      ~2-4.5 min per row (bench/).
+#   highlevel: high-level samples/s with 1, 3 and 9 vmapped seeds at Table 5's one update per
+#      sample, and 9 seeds at a quarter of that (bench/), ~5 min.
+# PARTS picks and orders them (default "retime study"), e.g. PARTS="rows highlevel" to repeat
+# those measurements on another card.
+# Environment variables shrink it for a check on a CPU, e.g. STUDY_MIN=1
+# TRAIN_PRESET=smoke TRAIN_ARGS="--eval-every 3" HL_ARGS="--preset smoke --iterations 2 --skill-hidden 32"
+# ROBOTS=walker RETIME_ROBOTS=walker ENVS=8 RETIME_ENVS=8
+# TASK_ARGS="--tasks hurdles --jobs 2 --steps 4 --repeats 1".
 set -u
 out=${1:?usage: gpu_open_work.sh OUT_DIR}
 mkdir -p "$out/bench"
 step() { echo "== $(date +%T) $*"; "$@"; local rc=$?; echo "== $(date +%T) exit $rc"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 
-task_rows() {
+task_rows() {  # task_rows ROBOTS ENVS...
+  local robots=$1; shift
   for envs in "$@"; do
-    for robot in ${ROBOTS:-walker humanoid}; do
+    for robot in $robots; do
       step python3 benchmarks/task_throughput.py --robots "$robot" --envs "$envs" \
         ${TASK_ARGS:---jobs 8 --steps 50 --repeats 2} --out "$out/bench" \
         --name "task_throughput_${robot}_gpu_${envs}"
@@ -44,7 +48,7 @@ task_rows() {
 }
 study() {
   SKILLS=${SKILLS:-docs/results/walker_cpu_skill} TRAIN_ARGS=${TRAIN_ARGS:-"--eval-every 250"} \
-    step bash experiments/gpu_walker_short_study.sh "$out/study" "${STUDY_MIN:-7}"
+    step bash experiments/gpu_walker_short_study.sh "$out/study" "${STUDY_MIN:-15}"
 }
 hl() {
   step python3 benchmarks/highlevel_throughput.py ${HL_ARGS:---iterations 40} \
@@ -55,7 +59,7 @@ highlevel() {
   hl --seeds 9 --updates-per-iter 16 --name highlevel_throughput_walker_gpu_quarter_updates
 }
 
-rows() { task_rows ${ENVS:-1024 16384}; }
-retime() { task_rows ${RETIME_ENVS:-4096}; }
-for part in ${PARTS:-study rows highlevel retime}; do "$part"; done
+rows() { task_rows "${ROBOTS:-walker humanoid}" ${ENVS:-1024 16384}; }
+retime() { task_rows "${RETIME_ROBOTS:-humanoid}" ${RETIME_ENVS:-4096}; }
+for part in ${PARTS:-retime study}; do "$part"; done
 echo "== $(date +%T) all done"
