@@ -380,7 +380,15 @@ def test_playback_replays_the_evaluated_episodes(multi, tmp_path, capsys):
     final = json.loads((out / "final_evaluation.json").read_text())
     run = playback.load_run(out, compiler_options=FAST_COMPILE)  # from disk alone
     assert run.iteration == result.config.run.iterations and run.runs == result.config.runs()
-    assert _differing(result.state, run.state) == []
+    # All the policy and the evaluation use is restored. The replay is not read: playback holds
+    # an empty buffer of the smallest valid size instead of the run's.
+    differing = _differing(result.state, run.state)
+    assert differing and all(p.startswith(".replay") for p in differing), differing
+
+    def nbytes(tree):
+        return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
+
+    assert nbytes(run.state.replay) < nbytes(result.state.replay) / 10
     e = result.config.run.eval_episodes
     lengths = np.zeros((2, e), int)
     qpos = {}

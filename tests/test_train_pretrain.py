@@ -25,7 +25,7 @@ import pytest
 
 from hsdjax import goal_spaces as gs
 from hsdjax.train import PRESET_NAMES, SkillPretrainConfig, driver, make_pretrain, preset, pretrain
-from hsdjax.train.checkpoint import Checkpointer, load_skill
+from hsdjax.train.checkpoint import Checkpointer, load_skill, supports_partial_restore
 from hsdjax.train.logging import RunLogger
 from hsdjax.train.pretrain import Pretrainer
 
@@ -385,6 +385,27 @@ def test_checkpointer_roundtrip_and_retention(tmp_path):
         ckpt.restore({**_tree(0.0), "w": jnp.zeros((4, 4))})
     with pytest.raises(ValueError, match="does not match"):
         ckpt.restore({**_tree(0.0), "extra": jnp.zeros(2)})
+    ckpt.close()
+
+
+@pytest.mark.skipif(not supports_partial_restore(), reason="orbax cannot restore a subset")
+def test_checkpointer_restore_can_skip_leaves(tmp_path):
+    """A skipped leaf is not read: the template's shape (here smaller) comes back as zeros,
+    and every other leaf as saved; the other leaves' layout is still checked."""
+    _save_steps(tmp_path, [4])
+    ckpt = Checkpointer(tmp_path)
+    template = {**_tree(0.0), "w": jnp.ones((1, 3), jnp.float32)}
+    restored = ckpt.restore(template, skip=lambda name: name == "w")
+    assert restored["w"].shape == (1, 3) and not np.asarray(restored["w"]).any()
+    for k, x in _tree(4.0).items():
+        if k != "w":
+            assert isinstance(restored[k], jax.Array)
+            assert restored[k].dtype == x.dtype and restored[k].shape == x.shape
+            np.testing.assert_array_equal(np.asarray(restored[k]), np.asarray(x))
+    with pytest.raises(ValueError, match="does not match"):
+        ckpt.restore({**template, "h": jnp.zeros((6,), jnp.bfloat16)}, skip=lambda n: n == "w")
+    with pytest.raises(ValueError, match="does not match"):
+        ckpt.restore({**template, "extra": jnp.zeros(2)}, skip=lambda n: n == "w")
     ckpt.close()
 
 

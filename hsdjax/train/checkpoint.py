@@ -46,6 +46,7 @@ import json
 import os
 import re
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -218,32 +219,42 @@ class Checkpointer:
                 f"no readable checkpoint config in {self.directory} ({type(e).__name__}: {e})"
             ) from e
 
-    def restore(self, template: Any) -> Any:
+    def restore(self, template: Any, skip: Callable[[str], bool] | None = None) -> Any:
         """The latest checkpoint, in the structure, dtypes and shardings of `template`.
 
         `template` is a freshly initialized state of the same run (e.g. `Pretrainer.init`).
         Raises ValueError when the checkpoint's layout (leaf paths, shapes, dtypes) differs.
+        `skip(leaf_name)`: leaves not read (their shapes may differ from the saved ones); they
+        come back as zeros of the template's shape, e.g. a playback's tiny replay instead of the
+        run's gigabytes (needs `supports_partial_restore()`).
         """
         steps = self._require_steps()
         names, leaves, treedef = _flatten(template)
+        skipped = {n for n in names if skip is not None and skip(n)}
+        if skipped and not supports_partial_restore():
+            raise ValueError(f"this orbax-checkpoint ({ocp.__version__}) cannot skip leaves")
         expected = _layout(names, leaves)
         abstract = {
             n: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=getattr(x, "sharding", None))
             for n, x in zip(names, leaves, strict=True)
-            if np.size(x) > 0
+            if np.size(x) > 0 and n not in skipped
         }
         first_error: Exception | None = None
         for i, step in enumerate(steps):
             try:
                 saved_layout = self._read_json(step, "layout")
-                if saved_layout != expected:
+                if _unskipped(saved_layout, skipped) != _unskipped(expected, skipped):
                     # A different run or code version, not a damaged checkpoint: no fallback.
                     raise _LayoutMismatch(
                         f"checkpoint step {step} in {self.directory} does not match the "
                         f"state to restore into: {_layout_diff(saved_layout, expected)}"
                     )
-                args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-                restored = self._manager.restore(step, args=args)["state"]
+                if skipped:  # read only the requested arrays (as numpy: put on device below)
+                    item = ocp.args.PyTreeRestore(item=abstract, partial_restore=True)
+                else:
+                    item = ocp.args.StandardRestore(abstract)
+                restored = self._manager.restore(step, args=ocp.args.Composite(state=item))
+                restored = restored["state"]
             except _LayoutMismatch as e:
                 raise ValueError(str(e)) from None
             except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
@@ -257,10 +268,12 @@ class Checkpointer:
                 continue
             out = []
             for n, x in zip(names, leaves, strict=True):
-                if n not in abstract:  # zero-size: a fresh buffer (the state may be donated)
+                if n not in abstract:  # zero-size or skipped: a fresh buffer (may be donated)
                     out.append(_fresh_empty(x))
                     continue
                 r = restored[n]
+                if not isinstance(r, jax.Array):  # a partial restore's numpy array
+                    r = _on_device(r, getattr(x, "sharding", None))
                 if tuple(r.shape) != tuple(np.shape(x)) or r.dtype != x.dtype:
                     raise ValueError(f"restored {n} has {r.shape} {r.dtype}, expected "
                                      f"{np.shape(x)} {x.dtype}")  # fmt: skip
@@ -280,6 +293,21 @@ class Checkpointer:
 
 class _LayoutMismatch(Exception):
     pass
+
+
+def supports_partial_restore() -> bool:
+    """Whether this orbax-checkpoint can read a subset of a checkpoint's arrays."""
+    fields = getattr(ocp.args.PyTreeRestore, "__dataclass_fields__", {})
+    return "partial_restore" in fields
+
+
+def _unskipped(layout: dict, skipped: set[str]) -> dict:
+    """The layout with skipped leaves' shapes left out (their names must still match)."""
+    return {n: (None if n in skipped else v) for n, v in layout.items()}
+
+
+def _on_device(x: np.ndarray, sharding: Any) -> jax.Array:
+    return jax.device_put(x, sharding) if sharding is not None else jnp.asarray(x)
 
 
 def _fresh_empty(x: Any) -> jax.Array:

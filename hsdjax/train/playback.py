@@ -15,8 +15,9 @@ from the fixed initial states (appendix E), the evaluation key of the checkpoint
 the same policy step (`SingleRunTrainer.record_evaluation`), so the recorded episode is the one
 the run's evaluation at that iteration scored. (It is compiled as a program of its own, which XLA
 may round differently in the last bits; a long, chaotic episode could drift from the evaluated
-one. In the tests every recorded episode has the evaluation's return, score and length.) The
-checkpoint holds the whole state (replay included), so loading a long run reads its replay too.
+one. In the tests every recorded episode has the evaluation's return, score and length.) Loading
+reads the checkpoint without its replay buffer, which playback does not use (the loaded state
+holds an empty buffer of the smallest valid size instead).
 """
 
 from __future__ import annotations
@@ -33,7 +34,13 @@ import numpy as np
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax.train import downstream
-from hsdjax.train.checkpoint import Checkpointer, Skill, has_checkpoint, skill_directory
+from hsdjax.train.checkpoint import (
+    Checkpointer,
+    Skill,
+    has_checkpoint,
+    skill_directory,
+    supports_partial_restore,
+)
 from hsdjax.train.config_checks import overrides_from_json
 from hsdjax.train.pretrain import policy_input
 from hsdjax.train.single_run import EVAL_SEED
@@ -108,11 +115,24 @@ def load_run(
                 "skill's directory (--skills)"
             )
         config.validate()
-        mr = downstream.make_multirun(config, compiler_options=compiler_options)
+        play_config, skip = config, None
+        if supports_partial_restore():
+            # Playback never reads the replay (the run's largest part, 0.56 GB per Walker run
+            # of the paper preset): its programs run with the smallest valid buffer instead,
+            # and the checkpoint's buffer is not read.
+            run = config.run
+            small = max(run.batch_size, run.num_envs * getattr(run, "interval", 1))
+            play_run = dataclasses.replace(run, buffer_size=small)
+            play_config, skip = dataclasses.replace(config, run=play_run), _is_replay
+        mr = downstream.make_multirun(play_config, compiler_options=compiler_options)
         template = jax.eval_shape(lambda: mr.init(mr.keys(), mr._per_run())[0])
-        state = ckpt.restore(template)
+        state = ckpt.restore(template, skip=skip)
         iteration = int(ckpt.restored_step)
     return LoadedRun(run_dir, config, mr, state, iteration)
+
+
+def _is_replay(leaf_name: str) -> bool:
+    return leaf_name.split("__")[0] == "replay"
 
 
 def _check_index(name: str, value: int, count: int, what: str) -> None:
