@@ -155,7 +155,8 @@ def cmd_train(args, field_names: list[str]) -> int:
 def cmd_report(args) -> int:
     from hsdjax.train.report import report
 
-    result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples)
+    result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples,
+                    equal_samples=args.equal_samples)  # fmt: skip
     print(Path(result["table"]).read_text())
     print(f"wrote {result['table']}, {result['curves']}, {result['summary']}")
     return 0
@@ -395,6 +396,12 @@ def _add_report(p: argparse.ArgumentParser) -> dict:
         type=float,
         default=None,
         help="report the evaluation nearest this many samples per run",
+    )
+    p.add_argument(
+        "--equal-samples",
+        action="store_true",
+        help="report each task at the most samples all its methods reached (runs stopped by "
+        "time budgets end at different samples)",
     )
     return {}
 

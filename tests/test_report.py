@@ -214,6 +214,34 @@ def test_cells_name_their_samples_where_a_task_ended_unevenly(tmp_path):
     assert "`--at-samples`" not in (out / "table.md").read_text()
 
 
+def test_equal_samples_reports_each_task_where_all_its_methods_are(tmp_path):
+    # hurdles: HSD-3 stopped at 2k samples, SAC ran to 300k (with an evaluation at 2k, and one at
+    # 2.1k that is nearer to nothing asked); limbo: HSD-3 at 1k, SAC at 3k.
+    write_run(tmp_path / "h", "hsd3", seeds(0, 1), [(1000, [1.0, 3.0]), (2000, [2.0, 4.0])])
+    write_run(tmp_path / "s", "sac", seeds(0, 1),
+              [(2000, [5.0, 5.0]), (2100, [6.0, 6.0]), (300_000, [9.0, 11.0])])  # fmt: skip
+    write_run(tmp_path / "l", "sac", seeds(0), [(1000, [1.0]), (3000, [7.0])], task="limbo")
+    write_run(tmp_path / "m", "hsd3", seeds(0), [(1000, [2.0])], task="limbo")
+    out = tmp_path / "out"
+    report(tmp_path, out, plot=False, equal_samples=True)
+    text = (out / "table.md").read_text()
+    assert "| Method | hurdles (at 2k) | limbo (at 1k) |" in text
+    assert table_rows(out)["HSD-3"] == ["3.00 ± 1.00 (2)", "**2.00 ± 0.00 (1)**"]
+    assert table_rows(out)["SAC"] == ["**5.00 ± 0.00 (2)**", "1.00 ± 0.00 (1)"]
+    s = summary_of(out)["walker"]
+    assert s["hurdles"]["sac"]["samples"] == 2000 and s["limbo"]["sac"]["samples"] == 1000
+    assert "`--at-samples`" not in text and '"at N"' not in text
+    # A method without an evaluation near its task's samples says where its cell is from.
+    write_run(tmp_path / "g", "sd", seeds(0), [(500, [0.5]), (1800, [0.7])])
+    report(tmp_path, out, plot=False, equal_samples=True)
+    assert "| Method | hurdles (at 1.8k) | limbo (at 1k) |" in (out / "table.md").read_text()
+    assert table_rows(out)["SAC"][0] == "**5.00 ± 0.00 (2)** at 2k"
+    assert table_rows(out)["HSD-3"][0] == "3.00 ± 1.00 (2) at 2k"
+    assert "none at (or within 10% of) its task's samples" in (out / "table.md").read_text()
+    with pytest.raises(ValueError, match="at_samples=2000 and equal_samples=True exclude"):
+        report(tmp_path, out, plot=False, at_samples=2000, equal_samples=True)
+
+
 def test_errors(tmp_path):
     write_run(tmp_path / "ok", "hsd3", seeds(0), [(1000, [1.0])])
     with pytest.raises(ValueError, match=r"'bogus'.*'return'.*'score'"):

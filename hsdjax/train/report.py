@@ -150,8 +150,8 @@ def _f(x) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _pool(key: tuple, segs: list[tuple], at_samples: float | None) -> dict:
-    """Seeds of one group, from one or more directories, on the samples all of them have."""
+def _common_samples(key: tuple, segs: list[tuple]) -> np.ndarray:
+    """The evaluation `samples` values all directories of one group have, sorted."""
     common = set.intersection(*(set(s.tolist()) for _, s, _, _ in segs))
     if not common:
         raise ValueError(
@@ -159,7 +159,12 @@ def _pool(key: tuple, segs: list[tuple], at_samples: float | None) -> dict:
             f"{[str(d) for d, *_ in segs]} share no evaluation `samples` value, "
             "so their seeds cannot be pooled"
         )
-    xs = np.array(sorted(common))
+    return np.array(sorted(common))
+
+
+def _pool(key: tuple, segs: list[tuple], at_samples: float | None) -> dict:
+    """Seeds of one group, from one or more directories, on the samples all of them have."""
+    xs = _common_samples(key, segs)
     vals = np.concatenate([v[np.searchsorted(s, xs)] for _, s, v, _ in segs], axis=1)
     mean, std = vals.mean(axis=1), vals.std(axis=1)  # ddof=0, as the table's footnote says
     i = len(xs) - 1 if at_samples is None else int(np.argmin(np.abs(xs - at_samples)))
@@ -233,23 +238,35 @@ def _cell(s: dict, bold: bool = False, with_samples: bool = False) -> str:
     return (f"**{text}**" if bold else text) + at
 
 
-def _table(results: dict, sweep: dict, metric: str, at_samples: float | None, mixed: dict) -> str:
-    when = (
-        "final = last evaluation"
-        if at_samples is None
-        else f"at ~{_fmt_samples(at_samples)} samples (the nearest evaluation)"
-    )
+def _table(
+    results: dict,
+    sweep: dict,
+    metric: str,
+    at_samples: float | None,
+    mixed: dict,
+    at_task: dict | None = None,
+) -> str:
+    """`at_task`: {(robot, task): samples} where each task is reported at its own samples."""
+    if at_task:
+        when = ("each task at the most samples all its methods reached (in its heading; the "
+                "nearest evaluation)")  # fmt: skip
+    elif at_samples is None:
+        when = "final = last evaluation"
+    else:
+        when = f"at ~{_fmt_samples(at_samples)} samples (the nearest evaluation)"
     out = [f"Mean evaluation {metric}, {when}; mean ± std across seeds (n seeds).", ""]
     any_uneven = any_far = any_short = False
 
-    def far(s: dict) -> bool:  # no evaluation near the asked samples (e.g. the run ended before)
-        return at_samples is not None and abs(s["samples"] - at_samples) > 0.1 * at_samples
+    def far(s: dict, target: float | None) -> bool:  # no evaluation near the target samples
+        return target is not None and abs(s["samples"] - target) > 0.1 * target
 
     for robot, tasks in results.items():
+        target = {t: (at_task or {}).get((robot, t), at_samples) for t in tasks}
+        heads = [f"{t} (at {_fmt_samples(target[t])})" if at_task else t for t in tasks]
         out += [
             f"## {robot}",
             "",
-            "| Method | " + " | ".join(tasks) + " |",
+            "| Method | " + " | ".join(heads) + " |",
             "|---" * (len(tasks) + 1) + "|",
         ]
         best = {t: min(map(_rank, by_m.values())) for t, by_m in tasks.items()}
@@ -259,16 +276,16 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None, mi
         any_uneven = any_uneven or any(uneven.values())
         for m in _row_order(k for by_m in tasks.values() for k in by_m):
             row = {t: by_m.get(m) for t, by_m in tasks.items()}
-            present = [s for s in row.values() if s is not None]
-            any_far = any_far or any(far(s) for s in present)
-            any_short = any_short or any(s["pooled_short"] for s in present)
+            present = [(t, s) for t, s in row.items() if s is not None]
+            any_far = any_far or any(far(s, target[t]) for t, s in present)
+            any_short = any_short or any(s["pooled_short"] for _, s in present)
             cells = [
                 "–"
                 if s is None
                 else _cell(
                     s,
                     _rank(s) == best[t] < math.inf,
-                    uneven[t] or far(s) or s["pooled_short"],
+                    uneven[t] or far(s, target[t]) or s["pooled_short"],
                 )
                 for t, s in row.items()
             ]
@@ -292,10 +309,16 @@ def _table(results: dict, sweep: dict, metric: str, at_samples: float | None, mi
             '\n"at N" also marks seeds pooled from directories that ended at different samples: '
             "the cell is at the last evaluation all of them have (the longer ones ran on)."
         )
-    if any_uneven and at_samples is None:
+    if at_task and (any_uneven or any_far):
+        out.append(
+            '\n"at N": the environment samples of that evaluation, given where a method has '
+            "none at (or within 10% of) its task's samples."
+        )
+    elif any_uneven and at_samples is None:
         out.append(
             '\n"at N": the environment samples of that evaluation, given where a task\'s '
-            "methods ended at different samples (compare them at one with `--at-samples`)."
+            "methods ended at different samples (compare them at one with `--at-samples`, "
+            "or each task at the samples all its methods reached with `--equal-samples`)."
         )
     elif any_uneven or any_far:
         out.append(
@@ -363,14 +386,22 @@ def report(
     metric: str = "return",
     at_samples: float | None = None,
     *,
+    equal_samples: bool = False,
     plot: bool = True,
 ) -> dict:
     """Writes table.md, summary.json and (with `plot`) curves.png to out_dir for the runs at or
     below `paths`; "final" is the last evaluation, or the one whose samples are nearest to
-    `at_samples`. Returns {"table", "curves", "summary": paths (curves None without plot),
-    "groups": number of (robot, task, method) groups}."""
+    `at_samples`, or with `equal_samples` the one nearest to the most samples that every method
+    (every group) of its task reached, per task: what compares runs that time budgets stopped
+    at different samples. Returns {"table", "curves", "summary": paths (curves None without
+    plot), "groups": number of (robot, task, method) groups}."""
     if metric not in METRICS:
         raise ValueError(f"metric {metric!r} is not one of {list(METRICS)}")
+    if equal_samples and at_samples is not None:
+        raise ValueError(
+            f"at_samples={at_samples!r} and equal_samples=True exclude each other: one sample "
+            "count for every task, or each task at the samples all its methods reached"
+        )
     if at_samples is not None and (
         isinstance(at_samples, bool) or not math.isfinite(at_samples) or at_samples < 0
     ):
@@ -422,11 +453,16 @@ def report(
     for (robot, task), names in mixed.items():
         warnings.warn(f"{robot}/{task}: runs of different presets {names} in one column",
                       stacklevel=2)  # fmt: skip
+    at_task: dict[tuple, float] = {}  # equal_samples: per (robot, task), the least last samples
+    if equal_samples:
+        for key, group in segs.items():
+            last = float(_common_samples(key, group)[-1])
+            at_task[key[:2]] = min(at_task.get(key[:2], math.inf), last)
     results: dict[str, dict[str, dict[str, dict]]] = {}
     sweep: dict[str, dict[str, list[dict]]] = {}
     for key, group in segs.items():
         robot, task, method, gs = key
-        stats = _pool(key, group, at_samples)
+        stats = _pool(key, group, at_task.get(key[:2], at_samples))
         by_m = results.setdefault(robot, {}).setdefault(task, {})
         if method != "sd_star":
             by_m[method] = stats
@@ -443,7 +479,7 @@ def report(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     table, summary, curves = out_dir / "table.md", out_dir / "summary.json", out_dir / "curves.png"
-    table.write_text(_table(results, sweep, metric, at_samples, mixed))
+    table.write_text(_table(results, sweep, metric, at_samples, mixed, at_task))
     summary.write_text(json.dumps({**results, "sd_star_sweep": sweep}, indent=1))
     if plot:  # last, so a missing matplotlib still leaves the table and summary
         _plot(results, metric, curves)
