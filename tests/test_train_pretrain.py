@@ -402,7 +402,8 @@ def test_checkpointer_restore_can_skip_leaves(tmp_path):
             assert isinstance(restored[k], jax.Array)
             assert restored[k].dtype == x.dtype and restored[k].shape == x.shape
             np.testing.assert_array_equal(np.asarray(restored[k]), np.asarray(x))
-    with pytest.raises(ValueError, match="does not match"):
+    # The message names the leaf that differs, not the skipped one.
+    with pytest.raises(ValueError, match=r"does not match.* 1 leaves differ.*e\.g\. h: "):
         ckpt.restore({**template, "h": jnp.zeros((6,), jnp.bfloat16)}, skip=lambda n: n == "w")
     with pytest.raises(ValueError, match="does not match"):
         ckpt.restore({**template, "extra": jnp.zeros(2)}, skip=lambda n: n == "w")

@@ -243,11 +243,13 @@ class Checkpointer:
         for i, step in enumerate(steps):
             try:
                 saved_layout = self._read_json(step, "layout")
-                if _unskipped(saved_layout, skipped) != _unskipped(expected, skipped):
+                saved_layout = _unskipped(saved_layout, skipped)
+                if saved_layout != _unskipped(expected, skipped):
                     # A different run or code version, not a damaged checkpoint: no fallback.
+                    diff = _layout_diff(saved_layout, _unskipped(expected, skipped))
                     raise _LayoutMismatch(
                         f"checkpoint step {step} in {self.directory} does not match the "
-                        f"state to restore into: {_layout_diff(saved_layout, expected)}"
+                        f"state to restore into: {diff}"
                     )
                 if skipped:  # read only the requested arrays (as numpy: put on device below)
                     item = ocp.args.PyTreeRestore(item=abstract, partial_restore=True)
