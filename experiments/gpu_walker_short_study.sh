@@ -47,4 +47,7 @@ status=0
 for pid in "${pids[@]}"; do wait "$pid" || status=1; done
 for log in "$out"/*-hsd3.log "$out"/*-sac.log; do echo "-- $log"; tail -n 2 "$log"; done
 $hsdjax report "$out"/*-hsd3 "$out"/*-sac --out "$out/report" || status=1
+# The time budgets stop the methods at different samples: each task at the samples all reached.
+$hsdjax report "$out"/*-hsd3 "$out"/*-sac --out "$out/report_equal_samples" --equal-samples \
+  > /dev/null || status=1
 exit $status

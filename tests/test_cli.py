@@ -246,9 +246,19 @@ def test_pipeline_refuses_stages_made_with_other_settings(tmp_path, monkeypatch)
                                          r"\(fields \['runs', 'seeds'\]\)"):  # fmt: skip
         pipeline.run_pipeline(two_seeds, tmp_path, progress=False)
     # Another time budget is no other setting for a finished stage: it is skipped.
-    monkeypatch.setattr(pipeline, "report", lambda runs, out: {"table": str(out / "t.md")})
+    reported = []
+
+    def fake_report(runs, out, **kwargs):
+        reported.append(kwargs)
+        return {"table": str(out / "t.md")}
+
+    monkeypatch.setattr(pipeline, "report", fake_report)
     later = dataclasses.replace(one_seed, train_time_budget_min=5.0)
     assert pipeline.run_pipeline(later, tmp_path, progress=False)["table"].endswith("t.md")
+    # Time budgets stop methods at different samples: the table compares them at equal ones.
+    assert reported == [{"equal_samples": True}]
+    assert pipeline.run_pipeline(one_seed, tmp_path, progress=False)["table"].endswith("t.md")
+    assert reported[-1] == {"equal_samples": False}
 
 
 def test_pipeline_restarts_a_stage_stopped_before_its_first_checkpoint(tmp_path):

@@ -4,7 +4,8 @@ report (`hsdjax pipeline`).
     out/skills/            the pre-training run (metrics, checkpoints, skill/)
     out/<task>-<method>/   one downstream run directory per task and method (all seeds; SD*
                            may be split into <task>-sd_star-<i>of<n>, a share of its goal spaces)
-    out/report/            curves.png, table.md, summary.json (`hsdjax.train.report`)
+    out/report/            curves.png, table.md, summary.json (`hsdjax.train.report`; with a
+                           time budget, each task at the samples all its methods reached)
 
 Presets (`PIPELINE_PRESETS`): "tiny" (the default: 10-20 minutes on 2 CPU cores, every stage
 real and nothing learned), "gpu" (one GPU, about 65 minutes: the `fast` skill preset for 5
@@ -244,6 +245,7 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
         downstream.train(train_config, out_dir=run_dir, resume=_resume(run_dir),
                          progress=progress)  # fmt: skip
     runs = list(train_configs)
-    result = report(runs, out / "report")
+    # Time budgets stop methods at different samples; the paper compares them at equal samples.
+    result = report(runs, out / "report", equal_samples=config.train_time_budget_min > 0)
     print(f"== report: {result['table']}", flush=True)
     return result
