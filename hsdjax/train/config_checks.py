@@ -63,13 +63,19 @@ def check_dtypes(config, names=("storage_dtype", "matmul_dtype")) -> None:
             raise ValueError(f"{name}={value!r}; valid choices: 'float32', 'bfloat16'")
 
 
+def check_known_fields(config_class, names, kind: str = "config") -> None:
+    """ValueError naming the unknown ones and the valid fields unless every name in `names` is
+    a field of the dataclass (class or instance) `config_class`."""
+    valid = [f.name for f in dataclasses.fields(config_class)]
+    unknown = sorted(set(names) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown {kind} field(s) {unknown}; valid fields: {valid}")
+
+
 def with_overrides(config, overrides: dict):
     """`config` with the fields in `overrides` replaced, validated; an unknown field is named
     with the valid ones."""
-    valid = [f.name for f in dataclasses.fields(config)]
-    unknown = sorted(set(overrides) - set(valid))
-    if unknown:
-        raise ValueError(f"unknown config field(s) {unknown}; valid fields: {valid}")
+    check_known_fields(config, overrides)
     config = dataclasses.replace(config, **overrides)
     config.validate()
     return config

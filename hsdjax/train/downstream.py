@@ -61,6 +61,7 @@ from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import (
     check_choice,
     check_ints,
+    check_known_fields,
     check_seed,
     check_time_budget,
     overrides_from_json,
@@ -171,9 +172,7 @@ class DownstreamConfig:
         run = dict(d["run"])
         run.pop("interval", None)  # HSD3TrainConfig.to_json adds c, derived from the fields
         run["env_overrides"] = overrides_from_json(run.get("env_overrides", {}))
-        valid = {f.name for f in dataclasses.fields(cls)}
-        if unknown := sorted(set(run) - valid):
-            raise ValueError(f"unknown run config field(s) {unknown}; valid: {sorted(valid)}")
+        check_known_fields(cls, run, "run config")
         return DownstreamConfig(
             method=method, run=cls(**run), seeds=int(d["seeds"]),
             goal_spaces=tuple(d.get("goal_spaces", ())), skill=d.get("skill"),

@@ -42,6 +42,7 @@ from hsdjax.train.config_checks import (
     check_env_overrides,
     check_eval_grid,
     check_ints,
+    check_known_fields,
     check_seed,
     check_time_budget,
     overrides_from_json,
@@ -152,10 +153,7 @@ class SkillPretrainConfig:
         """The configuration `to_json` wrote (a run's config.json or checkpoint config)."""
         d = dict(d)
         d["env_overrides"] = overrides_from_json(d.get("env_overrides", {}))
-        valid = {f.name for f in dataclasses.fields(SkillPretrainConfig)}
-        unknown = sorted(set(d) - valid)
-        if unknown:
-            raise ValueError(f"unknown config field(s) {unknown}; valid fields: {sorted(valid)}")
+        check_known_fields(SkillPretrainConfig, d)
         return SkillPretrainConfig(**d)
 
 
