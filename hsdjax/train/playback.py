@@ -169,8 +169,7 @@ def record_episode(run: LoadedRun, run_index: int = 0, episode: int = 0) -> Epis
         trajectory = jax.tree.map(
             lambda x: np.concatenate([x[:length], x[length - 1 : length]]), trajectory
         )
-    rewards = np.nan_to_num(np.asarray(out["reward"][:length], np.float64), nan=0.0, posinf=0.0,
-                            neginf=0.0)  # fmt: skip
+    rewards = np.asarray(out["reward"][:length], np.float64)
     names = gs.subset_names(trainer.env.spec.goal_space)
     carry = out["carry"]  # HSD-3's options; flat SAC carries nothing
     subsets = np.asarray(carry.subset[:length]) if hasattr(carry, "subset") else None

@@ -91,9 +91,10 @@ class SingleRunTrainer(CompiledCalls):
         steps; compiled on its own, so XLA may round differently in the last bits), for `steps`
         control steps without stopping. Of environment `episode` it keeps `record(its State)`
         at the start and after every step (`record`, leading axis steps + 1), and per step its
-        `reward`, `done`, `score` and `carry` (the policy's carry after the step; HSD-3: the
-        option that step executed). Its episode is the steps up to the first done; later steps
-        belong to the next one (the environment resets itself)."""
+        `reward` (a non-finite one counted 0, as in `evaluate_from`), `done`, `score` and
+        `carry` (the policy's carry after the step; HSD-3: the option that step executed). Its
+        episode is the steps up to the first done; later steps belong to the next one (the
+        environment resets itself)."""
         init, step = self.greedy_policy(state)
         pick = lambda s: jax.tree.map(lambda x: x[episode], s)  # noqa: E731
 
@@ -102,7 +103,8 @@ class SingleRunTrainer(CompiledCalls):
             key, k = jax.random.split(key)
             nxt, policy = step(states, policy, k)
             one = pick(nxt)
-            out = (record(one), one.reward, one.done, one.info["episode_score"], pick(policy))
+            reward = nan_to_zero(one.reward)
+            out = (record(one), reward, one.done, one.info["episode_score"], pick(policy))
             return (nxt, policy, key), out
 
         carry = (states, init(states), key)
