@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+RENDER_STEPS = 200  # `hsdjax render`'s control steps unless --steps (or a task run's episode)
+
 
 def _parse_value(text: str):
     """A Python literal (`0.1`, `(1, 2)`, `None`), true / false in any case, else the text."""
@@ -260,7 +262,7 @@ def cmd_render(args) -> int:
             print(result["grid"])
             return 0
         render.check_output(args.out)
-        steps = 200 if args.steps is None else args.steps
+        steps = RENDER_STEPS if args.steps is None else args.steps
         path = render.render_video(robot, args.task or "hurdles", args.out, steps=steps,
                                    seed=args.seed, width=args.width, height=args.height,
                                    camera=args.camera)  # fmt: skip
@@ -303,7 +305,7 @@ def _render_run(args) -> int:
             raise ValueError(f"{run_dir} holds a skill: --run-index, --episode and --skills "
                              "are for task runs")  # fmt: skip
         render.check_seed(args.seed)
-        steps = 200 if args.steps is None else args.steps
+        steps = RENDER_STEPS if args.steps is None else args.steps
         env, episode = playback.record_skill(load_skill(skill_dir), steps, args.seed)
     else:
         raise ValueError(f"{run_dir} holds neither a task run's checkpoint nor a skill "
@@ -478,8 +480,8 @@ def _add_render(p: argparse.ArgumentParser) -> dict:
     p.add_argument("--caption", action=argparse.BooleanOptionalAction, default=True,
                    help="with --run: label frames with step, return and goal space")  # fmt: skip
     p.add_argument("--steps", type=int, default=None,
-                   help="control steps to render (default 200; a task run's episode: all of "
-                   "it)")  # fmt: skip
+                   help=f"control steps to render (default {RENDER_STEPS}; a task run's "
+                   "episode: all of it)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0,
                    help="PRNG seed of the course and actions (with --run: of a skill's goals; "
                    "a task run's evaluation episodes are fixed)")  # fmt: skip
