@@ -37,7 +37,8 @@ from hsdjax.robots import Robot
 class PretrainConfig:
     """Table 3's environment hyper-parameters; `for_robot` gives each robot's defaults.
 
-    ctrl_cost: zeta. Table 3 gives 0.01 for the Walker (the published code uses 0.001) and 0.
+    ctrl_cost: zeta. The Walker's is the published code's 0.001 (Table 3 says 0.01, at which
+        walking toward an x goal costs about what it earns); the Humanoid's 0 in both.
     horizon: h, steps per goal at most.
     goal_threshold: epsilon_g, normalized distance under which a goal counts as reached.
     resample_prob: epsilon_r, per-step probability of ending the goal early.
@@ -55,7 +56,7 @@ class PretrainConfig:
     @staticmethod
     def for_robot(name: str) -> PretrainConfig:
         if name == "walker":
-            return PretrainConfig(ctrl_cost=0.01, resample_prob=0.0)
+            return PretrainConfig(ctrl_cost=0.001, resample_prob=0.0)
         return PretrainConfig(ctrl_cost=0.0, resample_prob=0.01)
 
     def validate(self, subset_labels: tuple[str, ...]) -> None:

@@ -76,10 +76,11 @@ class SkillPretrainConfig:
     warmup_samples: int = 10_000
     buffer_size: int = 3_000_000
     storage_dtype: str = "float32"
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    alpha_lr: float = 1e-3
-    reach_lr: float = 1e-3
+    # The published learning rates; Table 3 gives 1e-3 for all four, 10x these.
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-4
+    alpha_lr: float = 1e-4
+    reach_lr: float = 1e-4
     init_alpha: float = 0.1
     tau: float = 0.005
     hidden: int = 1024
@@ -89,7 +90,7 @@ class SkillPretrainConfig:
     refresh_period: int = 8  # steps between refreshes of the environments' cached resets
     chunk_iterations: int = 10  # iterations per compiled call (logging granularity)
     eval_every: int = 500  # iterations between evaluations (0: only at the end)
-    eval_envs_per_space: int = 8  # deterministic episodes per goal space per evaluation
+    eval_envs_per_space: int = 50  # deterministic goals per goal space per evaluation (published)
     controllability_samples: int = 512  # replay states per goal space for the estimate
     checkpoint_every: int = 1000  # iterations between checkpoints (0: only at the end)
     # Wall-clock limit in minutes (0: none): the run stops after the first chunk that ends past
@@ -194,6 +195,8 @@ def _preset(robot: str, name: str) -> SkillPretrainConfig:
             updates_per_iter=32, batch_size=1024 if walker else 2048,
             iterations=4_000 if walker else 12_000,
             warmup_samples=65_536,
+            # Its one GPU run was tuned at Table 3's rates; batches 4-8x larger take them well.
+            actor_lr=1e-3, critic_lr=1e-3, alpha_lr=1e-3, reach_lr=1e-3,
             eval_every=500, checkpoint_every=1000, chunk_iterations=25,
         )  # fmt: skip
     if name == "smoke":
@@ -547,7 +550,8 @@ class Pretrainer:
         """Deterministic skill, `eval_envs_per_space` goals per goal space, fixed seeds.
 
         Each episode draws one goal in its goal space and runs until that goal ends (reached,
-        horizon, or a fall). Returns per goal space the success rate and the mean final distance.
+        horizon, or a fall). Returns per goal space the success rate, the mean final distance
+        and the mean squared action (over the action's entries and the goal's steps).
         """
         cfg, env = self.config, self.eval_env
         masks = env.goal_space.subsets
@@ -567,20 +571,27 @@ class Pretrainer:
         horizon = env.config.horizon
 
         def one(carry, _):
-            states, active, reached, final = carry
+            states, active, reached, final, action_sq, steps = carry
             mean, _ = self.sac.actor.apply(actor_params, policy_input(states.obs))
-            nxt = jax.vmap(env.step)(states, jnp.tanh(mean))
+            action = jnp.tanh(mean)
+            nxt = jax.vmap(env.step)(states, action)
             ended = active & (nxt.done > 0)
             reached = reached | (active & (nxt.info["reached"] > 0))
             final = jnp.where(ended, nxt.info["distance"], final)
-            return (nxt, active & ~ended, reached, final), None
+            action_sq = action_sq + jnp.where(active, jnp.mean(action * action, axis=-1), 0.0)
+            steps = steps + active
+            return (nxt, active & ~ended, reached, final, action_sq, steps), None
 
         n = spaces.shape[0]
-        init = (states, jnp.ones(n, bool), jnp.zeros(n, bool), jnp.zeros(n))
-        (_, _, reached, final), _ = jax.lax.scan(one, init, None, length=horizon)
+        zeros = jnp.zeros(n)
+        init = (states, jnp.ones(n, bool), jnp.zeros(n, bool), zeros, zeros, zeros)
+        (_, _, reached, final, action_sq, steps), _ = jax.lax.scan(one, init, None, horizon)
         per_space = lambda x: x.reshape(masks.shape[0], k).mean(axis=1)  # noqa: E731
-        success = per_space(reached.astype(jnp.float32))
-        return {"success": success, "final_distance": per_space(final)}
+        return {
+            "success": per_space(reached.astype(jnp.float32)),
+            "final_distance": per_space(final),
+            "action_sq": per_space(action_sq / jnp.maximum(steps, 1.0)),
+        }
 
 
 def make_pretrain(config: SkillPretrainConfig, devices=None) -> Pretrainer:
@@ -745,6 +756,9 @@ def pretrain(
                     "success": np.asarray(last_eval["success"]).tolist(),
                     "final_distance": np.asarray(last_eval["final_distance"]).tolist(),
                     "controllability": np.asarray(last_ctrl).tolist(),
+                    "action_sq": np.asarray(last_eval["action_sq"]).tolist(),
+                    "success_mean": float(np.mean(last_eval["success"])),
+                    "per_goal_space": evaluation_table(last_eval, last_ctrl, names),
                     "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
                     "stopped_by_time_budget": it < config.iterations,
                     "machine": run_logging.machine_facts(),
@@ -757,12 +771,23 @@ def pretrain(
 def eval_summary(evaluation: dict, ctrl: np.ndarray, names) -> dict[str, float]:
     success = np.asarray(evaluation["success"])
     dist = np.asarray(evaluation["final_distance"])
+    action_sq = np.asarray(evaluation["action_sq"])
     out = {
         "eval/success_mean": float(success.mean()),
         "eval/final_distance_mean": float(dist.mean()),
         "eval/controllability_mean": float(np.mean(ctrl)),
+        "eval/action_sq_mean": float(action_sq.mean()),
     }
     for i, name in enumerate(names):
         out[f"eval_success/{name}"] = float(success[i])
+        out[f"eval_distance/{name}"] = float(dist[i])
+        out[f"eval_action_sq/{name}"] = float(action_sq[i])
         out[f"controllability/{name}"] = float(ctrl[i])
     return out
+
+
+def evaluation_table(evaluation: dict, ctrl: np.ndarray, names) -> dict[str, dict[str, float]]:
+    """final_evaluation.json's table: one row per goal space, keyed by its name."""
+    columns = {k: np.asarray(evaluation[k]) for k in ("success", "final_distance", "action_sq")}
+    columns["controllability"] = np.asarray(ctrl)
+    return {name: {k: float(v[i]) for k, v in columns.items()} for i, name in enumerate(names)}
