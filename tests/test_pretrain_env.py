@@ -42,7 +42,7 @@ SIZES = {  # proprio, extra, goal features, action
     "walker": (59, 14, 7, 6),
     "humanoid": (149, 20, 10, 21),
 }
-CTRL_COST = {"walker": 0.01, "humanoid": 0.0}  # Table 3
+CTRL_COST = {"walker": 0.001, "humanoid": 0.0}  # published (Table 3: Walker 0.01)
 RESAMPLE = {"walker": 0.0, "humanoid": 0.01}  # Table 3
 HORIZON, THRESHOLD, RESET_INTERVAL = 72, 0.1, 100
 

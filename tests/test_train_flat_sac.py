@@ -49,8 +49,7 @@ EPISODE = 12  # episode length of the smoke run (the preset: 20): falls and time
 
 def test_presets():
     walker, humanoid = preset("paper"), preset("paper", robot="humanoid")
-    # Appendix E: lr 3e-3 for the networks, alpha0 0.1; the published sizes per robot.
-    assert (walker.actor_lr, walker.critic_lr, walker.init_alpha) == (3e-3, 3e-3, 0.1)
+    # The published sizes per robot (tests/test_presets.py pins the learning rates).
     assert (walker.num_envs, walker.samples_per_iter, walker.updates_per_iter) == (1, 50, 50)
     assert (walker.batch_size, walker.buffer_size, walker.warmup_samples) == (256, 10**6, 1000)
     assert (humanoid.num_envs, humanoid.samples_per_iter, humanoid.batch_size) == (5, 500, 512)

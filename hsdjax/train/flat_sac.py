@@ -42,9 +42,8 @@ fold_in(PRNGKey(EVAL_SEED), e)), so every method is evaluated on identical episo
 Presets. The dataclass defaults are the published walker_sac config (hsd3 `config/agent/sac.yaml`
 and `walker_sac.yaml`: Adam lr 3e-4 for policy and critic, temperature lr 1e-4, alpha0 0.1,
 batch 256, 50 updates every 50 samples, 1000 warm-up / random samples, replay 10^6, 10^7
-samples). `paper` follows appendix E instead ("Baseline runs use a learning rate of 0.003 for
-neural networks and an initial temperature of 0.1": policy and critic lr 3e-3, 10x the published
-config; the appendix names no temperature learning rate, so it keeps the published 1e-4) with
+samples). `paper` keeps these learning rates (appendix E's "learning rate of 0.003 for neural
+networks" is 10x them; `--actor-lr 3e-3 --critic-lr 3e-3` restores it) with
 the published sizes per robot (Humanoid: `humanoid_sac.yaml`, 5 environments, batch 512, 50
 updates per 500 samples, 10^4 warm-up, replay 2 * 10^6) and the budgets of `hsd3`'s `paper`
 preset (5 * 10^6 Walker samples, 5 * 10^7 Humanoid) for like-for-like comparisons.
@@ -173,12 +172,10 @@ def _preset(name: str, robot: str, task: str) -> FlatSACConfig:
     walker = robot == "walker"
     base = dict(robot=robot, task=task, preset=name)
     if name == "paper":
-        # Appendix E: "a learning rate of 0.003 for neural networks and an initial temperature of
-        # 0.1" (the published config: 3e-4, FlatSACConfig's default; the temperature keeps the
-        # published lr 1e-4, the appendix names none). Sizes per robot as published (reference
-        # 5.4); budgets as hsd3's paper preset (Walker 5 * 10^6 samples, Humanoid 5 * 10^7),
-        # evaluations every 5 * 10^4 / 2 * 10^5 samples as published.
-        base.update(actor_lr=3e-3, critic_lr=3e-3, init_alpha=0.1)
+        # The published config's learning rates (the defaults; appendix E's 0.003 is 10x them)
+        # and initial temperature 0.1. Sizes per robot as published; budgets as hsd3's paper
+        # preset (Walker 5 * 10^6 samples, Humanoid 5 * 10^7), evaluations every 5 * 10^4 /
+        # 2 * 10^5 samples as published.
         if walker:
             return FlatSACConfig(
                 **base, num_envs=1, steps_per_iter=50, updates_per_iter=50, batch_size=256,

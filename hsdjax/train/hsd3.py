@@ -45,8 +45,8 @@ Not implemented here: data parallelism over several devices, and the published c
 absolute-x input of the high level. SD and HSD-Bandit use HSD-3's presets (appendix E: identical
 hyper-parameters); the published configs' own learning rates, environments and HSD-Bandit's
 31,000 warm-up samples are not (the README's deviations list them).
-The `paper` preset is Table 5 per robot (its learning rates are 10x those of the published
-config, which are the dataclass defaults).
+The `paper` preset is Table 5 per robot with the published config's learning rates (the
+dataclass defaults; Table 5's are 10x those).
 """
 
 from __future__ import annotations
@@ -211,14 +211,11 @@ def _preset(name: str, robot: str, task: str) -> HSD3TrainConfig:
         base["task_lr"] = 1e-4  # the published Humanoid config
     if name == "paper":
         # Table 5 per robot: Walker 1 environment, 50 samples and 50 updates of batch 256 per
-        # iteration, replay 10^6, 10^3 warm-up samples, evaluation every 1000 iterations, and its
-        # learning rates (10x those of the published config, which are HSD3TrainConfig's
-        # defaults); Humanoid 5 environments x 100 steps (500 samples), batch 512, replay 2 * 10^6,
-        # 10^4 warm-up, evaluation every 400 iterations. Walker's 5 * 10^6 samples are the budget
-        # the appendix reports (Humanoid 5 * 10^7).
-        lrs = (dict(task_lr=3e-3, subgoal_lr=3e-3, critic_lr=1e-3, alpha_lr=1e-3) if walker
-               else dict(task_lr=1e-3, subgoal_lr=3e-3, critic_lr=1e-3, alpha_lr=1e-3))  # fmt: skip
-        base.update(lrs)
+        # iteration, replay 10^6, 10^3 warm-up samples, evaluation every 1000 iterations;
+        # Humanoid 5 environments x 100 steps (500 samples), batch 512, replay 2 * 10^6, 10^4
+        # warm-up, evaluation every 400 iterations. Walker's 5 * 10^6 samples are the budget the
+        # appendix reports (Humanoid 5 * 10^7). Learning rates: the published config's (the
+        # defaults); Table 5's are 10x those.
         if walker:
             return HSD3TrainConfig(
                 **base, num_envs=1, steps_per_iter=50, updates_per_iter=50, batch_size=256,
