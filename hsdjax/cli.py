@@ -113,6 +113,21 @@ def _skill_dir(path: str) -> str:
                      f"from `hsdjax pretrain --out {path}`, or a skill directory)")  # fmt: skip
 
 
+def _shipped_skill(robot: str) -> str:
+    """The package's skill for `robot` (`hsdjax.skills`), said in the command's first line."""
+    from hsdjax import skills
+
+    try:
+        directory = skills.path(robot)
+    except ValueError as e:
+        raise SystemExit(f"hsdjax train: {e}") from None
+    mean = skills.evaluation(robot).get("success_mean")
+    reach = f", mean success {mean:.2f} over its goal spaces" if mean is not None else ""
+    print(f"using the shipped {robot} skill ({directory.resolve()}{reach}); --skills DIR "
+          f"chooses another", flush=True)  # fmt: skip
+    return str(directory)
+
+
 def cmd_train(args, field_names: list[str]) -> int:
     from hsdjax.train import downstream
 
@@ -122,9 +137,7 @@ def cmd_train(args, field_names: list[str]) -> int:
     if args.method == "sac" and args.skills is not None:
         raise SystemExit("hsdjax train: --method sac trains without skills; drop --skills")
     if args.method != "sac":
-        if args.skills is None:
-            raise SystemExit(f"hsdjax train: --method {args.method} needs --skills DIR")
-        skill = _skill_dir(args.skills)
+        skill = _skill_dir(args.skills) if args.skills is not None else _shipped_skill(args.robot)
     spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
     if args.goal_spaces is not None and not spaces:  # as `pipeline --tasks ,`: not the default
         raise SystemExit(f"hsdjax train: no goal spaces given (--goal-spaces {args.goal_spaces!r})")
@@ -361,7 +374,10 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
         "per run, the same updates per sample, for a GPU",
     )
     p.add_argument(
-        "--skills", default=None, help="pre-training run directory (or its skill/); not for sac"
+        "--skills",
+        default=None,
+        help="pre-training run directory (or its skill/); default: the robot's shipped skill "
+        "(hsdjax.skills); not for sac",
     )
     p.add_argument("--seeds", type=int, default=1, help="independent runs in one program")
     p.add_argument(

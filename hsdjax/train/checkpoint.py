@@ -620,12 +620,16 @@ def load_skill(directory: str | Path) -> Skill:
         policy.init, jax.random.PRNGKey(0), jnp.zeros((1, int(net["obs_size"])), jnp.float32)
     )
     raw = flax.serialization.msgpack_restore(policy_file.read_bytes())
-    expected = {k: (tuple(v.shape), str(v.dtype)) for k, v in flatten_dict(shapes).items()}
+    # A shipped skill may store its weights in bfloat16 (half the bytes); they compute in float32.
+    stored = net.get("param_dtype", "float32")
+    if stored not in ("float32", "bfloat16"):
+        raise ValueError(f"{skill_file}: param_dtype={stored!r}; valid: float32, bfloat16")
+    expected = {k: (tuple(v.shape), stored) for k, v in flatten_dict(shapes).items()}
     got = {
         k: (tuple(np.shape(v)), str(np.asarray(v).dtype))
         for k, v in (flatten_dict(raw) if isinstance(raw, dict) else {}).items()
     }
     if got != expected:
         raise ValueError(f"{policy_file} does not hold the parameters of the network {net}")
-    params = jax.tree.map(jnp.asarray, raw)
+    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), raw)
     return Skill(config=config, params=params, goal_space=goal_space, policy=policy)

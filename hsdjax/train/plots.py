@@ -103,6 +103,25 @@ def _train_curves(records: list[dict]) -> dict:
     }
 
 
+def _heatmap(ax, evals: dict, key: str) -> None:
+    """One row per goal space (named), one column per evaluation: the per-space view of the
+    paper's Figure 9, readable where 31 overlaid curves are not."""
+    names = list(evals[key])
+    if not names:
+        ax.set_axis_off()
+        return
+    grid = [[v if math.isfinite(v) else float("nan") for v in evals[key][n]] for n in names]
+    image = ax.imshow(grid, aspect="auto", cmap="viridis", vmin=0.0, vmax=1.0,
+                      interpolation="nearest")  # fmt: skip
+    ax.set_yticks(range(len(names)), names, fontsize=6)
+    samples = evals["samples"]
+    ticks = sorted({0, len(samples) - 1, *range(0, len(samples), max(1, len(samples) // 6))})
+    ax.set_xticks(ticks, [f"{samples[i] / 1e6:.2g}M" for i in ticks], fontsize=7)
+    ax.set_xlabel("environment samples at each evaluation")
+    ax.set_title(f"{key} per goal space")
+    ax.figure.colorbar(image, ax=ax, fraction=0.03, pad=0.01)
+
+
 def plot_run(run_dir: str | Path, out_png: str | Path | None = None) -> Path:
     """Draws the run's curves to `out_png` (default run_dir/curves.png); returns its path."""
     from matplotlib import colormaps
@@ -126,10 +145,11 @@ def plot_run(run_dir: str | Path, out_png: str | Path | None = None) -> Path:
         except (json.JSONDecodeError, AttributeError):
             pass
 
-    rows = 2 if evals is not None else 1
-    fig = Figure(figsize=(13, 4.2 * rows + (1.2 if evals is not None else 0)))
+    rows = 3 if evals is not None else 1
+    heights = [1.0, 1.6, 1.0] if evals is not None else [1.0]
+    fig = Figure(figsize=(13, 4.2 * sum(heights) + (1.2 if evals is not None else 0)))
     FigureCanvasAgg(fig)
-    axes = fig.subplots(rows, 2, squeeze=False)
+    axes = fig.subplots(rows, 2, squeeze=False, gridspec_kw={"height_ratios": heights})
 
     if evals is not None:
         cmap = colormaps["turbo"]
@@ -151,6 +171,8 @@ def plot_run(run_dir: str | Path, out_png: str | Path | None = None) -> Path:
         handles, labels = axes[0, 0].get_legend_handles_labels()
         if handles:
             fig.legend(handles, labels, loc="lower center", ncol=6, fontsize=6, frameon=False)
+        for ax, key in ((axes[1, 0], "success"), (axes[1, 1], "controllability")):
+            _heatmap(ax, evals, key)
 
     bottom = axes[rows - 1]
     for ax, key, label in (
