@@ -1,21 +1,25 @@
 #!/usr/bin/env bash
-# Walker skills on one GPU, as one background job: the A/B of Table 3's values against the
-# published code's, then Table 3's schedule to its end with the published values.
+# Walker skills on one GPU, as one background job: Table 3's schedule with the published values,
+# then the A/B of Table 3's values against the published code's.
+#   full          `paper_parallel` (10M samples, 500k updates of batch 256) with the published
+#                 values, evaluated every EVAL_EVERY iterations at 50 goals per goal space, for
+#                 at most FULL_MIN minutes
 #   ab_appendix   zeta 0.01, learning rates 1e-3 (Table 3)
 #   ab_zeta       zeta 0.001 (published), learning rates 1e-3
 #   ab_published  zeta 0.001, learning rates 1e-4 (published; the presets' defaults)
-#   full          `paper_parallel` (10M samples, 500k updates of batch 256) with the published
-#                 values, evaluated every EVAL_EVERY iterations at 50 goals per goal space
 # The A/B runs get AB_MIN minutes each (compilation included, the same for all three), one after
-# the other on the same card; `full` gets what is left of DEADLINE_MIN for the whole job, less a
-# minute for its last evaluation and export. Each run's directory lands in OUT as it goes.
+# the other on the same card, shortened so that all three end within DEADLINE_MIN of the job's
+# start (each run costs about AB_OVERHEAD_MIN more: start-up, last evaluation, export). Each
+# run's directory lands in OUT as it goes.
 #   bash experiments/gpu_walker_skills.sh OUT
 # Start it with `setsid ... &` and pack OUT every 30 s (experiments/README.md has the command).
-# A CPU check: PRESET=smoke AB_MIN=0.2 DEADLINE_MIN=2 EVAL_EVERY=3 bash experiments/... /tmp/x
+# A CPU check: PRESET=smoke FULL_MIN=0.2 AB_MIN=0.1 DEADLINE_MIN=3 EVAL_EVERY=3 bash ...
 set -u
 out=${1:?usage: gpu_walker_skills.sh OUT}
+full_min=${FULL_MIN:-13}
 ab_min=${AB_MIN:-3}
-deadline_min=${DEADLINE_MIN:-27}
+deadline_min=${DEADLINE_MIN:-28}
+overhead_min=${AB_OVERHEAD_MIN:-1.2}
 preset=${PRESET:-paper_parallel}
 eval_every=${EVAL_EVERY:-1000}
 mkdir -p "$out"
@@ -34,9 +38,15 @@ pretrain() {  # pretrain NAME BUDGET_MIN ARGS...
   echo "== $(date +%T) $name exit $?: $(tail -n 1 "$out/$name.log")"
 }
 
-pretrain ab_appendix "$ab_min" --env ctrl_cost=0.01 $table3_lr
-pretrain ab_zeta "$ab_min" $table3_lr
-pretrain ab_published "$ab_min"
-left=$(python3 -c "print(round(max(0.5, $deadline_min - ($(date +%s) - $start) / 60 - 1), 2))")
-pretrain full "$left"
+pretrain full "$full_min"
+ab=$(python3 -c "
+left = $deadline_min - ($(date +%s) - $start) / 60
+print(round(min($ab_min, left / 3 - $overhead_min), 2))")
+if python3 -c "import sys; sys.exit(not $ab >= 0.5)"; then
+  pretrain ab_appendix "$ab" --env ctrl_cost=0.01 $table3_lr
+  pretrain ab_zeta "$ab" $table3_lr
+  pretrain ab_published "$ab"
+else
+  echo "== $(date +%T) no time left for the A/B ($ab min per run)"
+fi
 echo "== $(date +%T) all done"
