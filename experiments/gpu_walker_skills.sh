@@ -22,6 +22,7 @@ deadline_min=${DEADLINE_MIN:-28}
 overhead_min=${AB_OVERHEAD_MIN:-1.2}
 preset=${PRESET:-paper_parallel}
 eval_every=${EVAL_EVERY:-1000}
+AB_ARGS=${AB_ARGS:-}  # e.g. "--buffer-size 1000000": a smaller final checkpoint
 mkdir -p "$out"
 start=$(date +%s)
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$out/gpu.txt" \
@@ -38,14 +39,18 @@ pretrain() {  # pretrain NAME BUDGET_MIN ARGS...
   echo "== $(date +%T) $name exit $?: $(tail -n 1 "$out/$name.log")"
 }
 
-pretrain full "$full_min"
+[ "$full_min" != 0 ] && pretrain full "$full_min"
+runs=3
+[ "${AB_CONCURRENT:-0}" = 1 ] && runs=1  # all three share the card for the same wall clock
 ab=$(python3 -c "
 left = $deadline_min - ($(date +%s) - $start) / 60
-print(round(min($ab_min, left / 3 - $overhead_min), 2))")
+print(round(min($ab_min, left / $runs - $overhead_min), 2))")
 if python3 -c "import sys; sys.exit(not $ab >= 0.5)"; then
-  pretrain ab_appendix "$ab" --env ctrl_cost=0.01 $table3_lr
-  pretrain ab_zeta "$ab" $table3_lr
-  pretrain ab_published "$ab"
+  amp=""; [ "$runs" = 1 ] && amp="&"
+  eval pretrain ab_appendix "$ab" --env ctrl_cost=0.01 $table3_lr $AB_ARGS "$amp"
+  eval pretrain ab_zeta "$ab" $table3_lr $AB_ARGS "$amp"
+  eval pretrain ab_published "$ab" $AB_ARGS "$amp"
+  wait
 else
   echo "== $(date +%T) no time left for the A/B ($ab min per run)"
 fi
