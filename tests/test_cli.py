@@ -20,7 +20,6 @@ def _exit_message(argv) -> str:
 
 
 def test_train_errors_name_the_bad_value(tmp_path):
-    assert "needs --skills" in _exit_message(["train", "--method", "hsd3", "--out", str(tmp_path)])
     message = _exit_message(["train", "--skills", str(tmp_path), "--out", str(tmp_path)])
     assert "no exported skill" in message and str(tmp_path) in message
     message = _exit_message(["train", "--method", "sac", "--batch-size", "-3", "--out", "x"])

@@ -1,0 +1,88 @@
+"""hsdjax.skills: finding, loading and choosing the package's shipped skills, and bfloat16 weights."""
+
+from __future__ import annotations
+
+import json
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hsdjax import skills
+from hsdjax.cli import main
+from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, export_skill, load_skill
+from hsdjax.train.pretrain import make_pretrain
+from hsdjax.train.pretrain import preset as pretrain_preset
+
+
+@pytest.fixture(scope="module")
+def tiny_skill(tmp_path_factory):
+    """An untrained 16-unit Walker skill as `hsdjax pretrain` exports it."""
+    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
+    obs = jnp.zeros((1, trainer.sac.obs_dim))
+    params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)
+    return export_skill(tmp_path_factory.mktemp("run") / "skill", trainer, params)
+
+
+def _ship(skill_dir, root, robot="walker", dtype="float32"):
+    """Lays `skill_dir` out as skills/<robot>/ the way experiments/ship_skill.py does."""
+    dest = root / robot
+    dest.mkdir(parents=True)
+    meta = json.loads((skill_dir / SKILL_FILE).read_text())
+    meta["network"]["param_dtype"] = dtype
+    raw = flax.serialization.msgpack_restore((skill_dir / POLICY_FILE).read_bytes())
+    stored = jax.tree.map(lambda x: np.asarray(jnp.asarray(x, jnp.dtype(dtype))), raw)
+    (dest / POLICY_FILE).write_bytes(flax.serialization.to_bytes(stored))
+    (dest / SKILL_FILE).write_text(json.dumps(meta))
+    (dest / "final_evaluation.json").write_text(json.dumps({"success_mean": 0.25}))
+    return dest
+
+
+def test_no_shipped_skill_names_the_way_to_make_one(tmp_path, monkeypatch):
+    monkeypatch.setattr(skills, "_ROOT", tmp_path)
+    assert skills.shipped() == ()
+    with pytest.raises(ValueError, match="no shipped skill for the humanoid.*hsdjax pretrain "
+                                         "--robot humanoid"):  # fmt: skip
+        skills.path("humanoid")
+    with pytest.raises(ValueError, match=r"unknown robot 'cheetah'; valid robots: \['walker'"):
+        skills.load("cheetah")
+    # hsdjax train without --skills says the same, before anything is built
+    with pytest.raises(SystemExit, match="no shipped skill for the walker"):
+        main(["train", "--method", "hsd3", "--out", str(tmp_path / "run")])
+
+
+def test_shipped_skill_loads_and_is_the_train_default(tiny_skill, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(skills, "_ROOT", tmp_path)
+    dest = _ship(tiny_skill, tmp_path)
+    assert skills.shipped() == ("walker",)
+    loaded, original = skills.load("walker"), load_skill(tiny_skill)
+    for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(original.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert skills.evaluation("walker")["success_mean"] == 0.25
+    from hsdjax.cli import _shipped_skill
+
+    assert _shipped_skill("walker") == str(dest)
+    line = capsys.readouterr().out
+    assert "using the shipped walker skill" in line and "mean success 0.25" in line
+
+
+def test_bfloat16_weights_load_as_float32(tiny_skill, tmp_path):
+    dest = _ship(tiny_skill, tmp_path, dtype="bfloat16")
+    original, half = load_skill(tiny_skill), load_skill(dest)
+    assert (dest / POLICY_FILE).stat().st_size < 0.6 * (tiny_skill / POLICY_FILE).stat().st_size
+    for a, b in zip(jax.tree.leaves(half.params), jax.tree.leaves(original.params), strict=True):
+        assert a.dtype == jnp.float32
+        np.testing.assert_array_equal(a, np.asarray(b, jnp.bfloat16).astype(np.float32))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, original.obs_size))
+    np.testing.assert_allclose(half.act(obs), original.act(obs), atol=0.02)
+
+
+def test_a_skill_declaring_another_weight_dtype_is_refused(tiny_skill, tmp_path):
+    dest = _ship(tiny_skill, tmp_path)
+    meta = json.loads((dest / SKILL_FILE).read_text())
+    meta["network"]["param_dtype"] = "float16"
+    (dest / SKILL_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="param_dtype='float16'; valid: float32, bfloat16"):
+        load_skill(dest)
