@@ -1,4 +1,4 @@
-"""hsdjax.skills: finding, loading and choosing the package's shipped skills, and bfloat16 weights."""
+"""hsdjax.skills: finding, loading and choosing the shipped skills, and bfloat16 weights."""
 
 from __future__ import annotations
 
