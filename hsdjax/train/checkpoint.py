@@ -582,20 +582,42 @@ def skill_digest(directory: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
+def _read_skill_json(path: Path) -> dict:
+    try:
+        config = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(
+            f"{path} is not valid JSON ({e}): expected the skill description that "
+            "export_skill writes (a copy cut short? copy or export it again)"
+        ) from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} holds a {type(config).__name__}, not a skill description")
+    return config
+
+
 def load_skill(directory: str | Path) -> Skill:
-    """Loads a skill written by `export_skill`; ValueError if `directory` holds none."""
-    d = Path(directory)
+    """Loads a skill written by `export_skill` from its directory or from the pre-training run
+    directory holding it in `skill/`; ValueError naming the file if there is none or it is bad."""
+    d = skill_directory(directory)
     skill_file, policy_file = d / SKILL_FILE, d / POLICY_FILE
     if not skill_file.is_file() or not policy_file.is_file():
         raise ValueError(
-            f"no exported skill in {d}: expected {SKILL_FILE} and {POLICY_FILE} "
-            "(written by hsdjax.train.checkpoint.export_skill at the end of pre-training)"
+            f"no exported skill in {d}: expected {SKILL_FILE} and {POLICY_FILE} in it or in its "
+            "skill/ (written by hsdjax.train.checkpoint.export_skill at the end of pre-training)"
         )
-    config = json.loads(skill_file.read_text())
+    config = _read_skill_json(skill_file)
     if config.get("format") != SKILL_FORMAT:
         raise ValueError(f"{skill_file} is not an hsdjax skill (format={config.get('format')!r})")
     if config.get("version") != SKILL_VERSION:
         raise ValueError(f"{skill_file}: unsupported skill version {config.get('version')!r}")
+    try:
+        return _skill_from_files(config, skill_file, policy_file)
+    except (KeyError, TypeError, AttributeError) as e:  # a field missing or of the wrong type
+        what = f"no field {e}" if isinstance(e, KeyError) else str(e)
+        raise ValueError(f"{skill_file} is not a complete skill description ({what})") from None
+
+
+def _skill_from_files(config: dict, skill_file: Path, policy_file: Path) -> Skill:
     net = config["network"]
     goal_space = _goal_space_from_json(config["goal_space"])
     _check_goal_space(config["robot"], goal_space)
@@ -619,7 +641,13 @@ def load_skill(directory: str | Path) -> Skill:
     shapes = jax.eval_shape(
         policy.init, jax.random.PRNGKey(0), jnp.zeros((1, int(net["obs_size"])), jnp.float32)
     )
-    raw = flax.serialization.msgpack_restore(policy_file.read_bytes())
+    try:
+        raw = flax.serialization.msgpack_restore(policy_file.read_bytes())
+    except ValueError as e:  # msgpack's "Unpack failed: incomplete input" names no file
+        raise ValueError(
+            f"{policy_file} is not readable msgpack ({e}): expected the skill "
+            "policy's parameters (a copy cut short? copy or export it again)"
+        ) from None
     # A shipped skill may store its weights in bfloat16 (half the bytes); they compute in float32.
     stored = net.get("param_dtype", "float32")
     if stored not in ("float32", "bfloat16"):
