@@ -9,7 +9,7 @@ For each robot and batch size, three rollouts of random actions in [-1, 1] run i
 - env: `PretrainEnv.step` (physics, contact forces, features, goals, rewards, auto-reset);
 - env+refresh: env plus the training loops' cached-reset refresh
   (`maybe_refresh_initial_states`: fresh resets for N/2 environments every 8 steps,
-  `--refresh-period`, and whenever N/2 caches are used; before 2026-12-18, N/8 every 8 steps).
+  `--refresh-period`, and whenever N/2 caches are used).
 Compile time is reported separately; run time is the median of `--repeats` calls.
 """
 

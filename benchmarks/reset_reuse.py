@@ -5,8 +5,8 @@ An environment resets to its cached initial state (`State.init_data`) and marks 
 its cache still marked used repeats a start state. This script counts those resets in
 random-action rollouts (the pre-training warm-up, where episodes are shortest) under the
 trainers' schedule (`refresh_count(N)` = N/2 every `period` steps and as soon as N/2 are used)
-and under fixed schedules of N/k every `period` steps for comparison (the schedule of before
-2026-12-18: N/4 in the pre-training loop, N/8 in the throughput benchmarks).
+and under fixed schedules of N/k every `period` steps for comparison (e.g. the earlier N/4 and
+N/8).
 
     python benchmarks/reset_reuse.py                        # CPU: both robots, Table 3's N
     python benchmarks/reset_reuse.py --robots walker --envs 20 --steps 480

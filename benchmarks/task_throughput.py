@@ -5,8 +5,7 @@
     python benchmarks/task_throughput.py --envs 4096 --jobs 8     # compile 8 programs at once
 
 For each robot and batch size, `--steps` control steps of random actions in [-1, 1] run inside
-one `lax.scan`, as the training loops run them (with their cached-reset refresh; before
-2026-12-18 a fixed N/8 every 8 steps), for
+one `lax.scan`, as the training loops run them (with their cached-reset refresh), for
 the floor-only pre-training environment ("pretrain", the reference) and for each task, in the
 same run on the same card. The target of the tasks issue is every task at >= 70% of the
 floor-only throughput at 4,096 environments. Compile time is reported separately.
@@ -17,11 +16,9 @@ at once. Timing waits until every worker has compiled (a barrier: compiling proc
 for the host CPU that launches the GPU's kernels, which skewed a first run by up to 1.8x), then
 the workers take turns: each holds an exclusive file lock while it times. With more programs
 than `--jobs`, later batches start compiling while the first still times, so give `--jobs` at
-least the number of programs (16 for both robots at one batch size). Compiling did not scale
-with the host's cores: on a 16-core GPU host a Humanoid program compiled in 70-77 s with 4 jobs,
-while 16 Humanoid programs (1,024 and 16,384 environments) at once had not compiled after 200 s;
-Walker programs took 40-44 s with 4 jobs, and 16 at once had not compiled after 140 s.
-Within a 10-minute call, time one robot at one batch size (8 programs, `--jobs 8`) per command.
+least the number of programs (16 for both robots at one batch size). Compiling does not scale
+with the host's cores (16 programs at once compile far slower than 4), so within a 10-minute
+call time one robot at one batch size (8 programs, `--jobs 8`) per command.
 """
 
 from __future__ import annotations

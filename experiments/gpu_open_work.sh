@@ -1,20 +1,16 @@
 #!/usr/bin/env bash
-# The GPU measurements the open issues still lack, in priority order, as one background job, so
-# that one machine start serves the whole device session: a start that fails costs 1.5-3 minutes
-# of the session's 30 (on 2026-12-17, 13 failed starts and 3 refusals took 1,486 s, and the
-# 314 s left were too few to start a machine).
+# GPU measurements of the open issues as one background job, so that one machine start serves
+# the whole device session (a start that fails costs minutes of the session's 30).
 # The same device command serves every call (after the usual pip/PYTHONPATH line): it starts the
 # job unless this machine already runs it, then packs what the job has written every 30 s, so a
-# call cut short by its time limit (which shrinks as the session's device time runs out) still
-# brings back the latest complete tarball; chain calls within the 30 s the machine stays warm:
+# call cut short by its time limit still brings back the latest complete tarball; chain calls
+# within the 30 s the machine stays warm:
 #   [ -f /tmp/open_work.log ] || (setsid bash experiments/gpu_open_work.sh /tmp/open_work \
 #     > /tmp/open_work.log 2>&1 &); while sleep 30; do tar czf $OUT/t.tgz -C /tmp \
-#     --exclude=checkpoints open_work open_work.log && mv $OUT/t.tgz $OUT/open_work.tgz; \
-#     grep -q "all done" /tmp/open_work.log && break; done
-# Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has). The
-# session of 2026-12-22 (one H100, commit d9f0a2e) ran `study` (with the committed CPU skill),
-# `rows`, `highlevel` and the Walker's `retime` in 28 minutes and committed them. What is still
-# open comes first in the default order:
+#     --exclude=checkpoints --exclude=skill open_work open_work.log && \
+#     mv $OUT/t.tgz $OUT/open_work.tgz; grep -q "all done" /tmp/open_work.log && break; done
+# (a call returns files of 16 MiB at most: skills' weights travel apart, experiments/README.md)
+# Steps, each written to OUT_DIR as soon as it is measured (a job cut off keeps what it has):
 #   skill: Walker pre-training at Table 3's schedule (`paper_parallel`, projected 12 minutes on an
 #      H100, never run to its end), stopped after SKILL_MIN (default 14) minutes (skill_run/; its
 #      exported skill/ comes back in the tarball, its checkpoints do not).
@@ -22,8 +18,8 @@
 #      (default 7) minutes per run, all six at once (study/), with SKILLS, else the skill of
 #      `skill` if it ran, else the committed CPU skill; 7-minute runs reached 32k-96k samples per
 #      seed and about 9.5 minutes with compilation and the report.
-#   retime: the tasks at 4,096 environments (RETIME_ENVS) for RETIME_ROBOTS (default humanoid:
-#      the Walker's were re-timed on 2026-12-22, the Humanoid's 4,096 row was cut off), ~5 min.
+#   retime: the tasks at 4,096 environments (RETIME_ENVS) for RETIME_ROBOTS (default humanoid,
+#      whose 4,096 row predates the current task code), ~5 min.
 #   rows: every task against floor-only at 1,024 and 16,384 environments (ENVS), one robot at
 #      one batch size per command (8 programs compiling at once: 16 did not finish in 200 s),
 #      ~2-4.5 min per row (bench/).

@@ -117,8 +117,7 @@ class RobotEnv:
     def initial_pair(self, keys: jax.Array) -> tuple[mjx.Data, mjx.Data]:
         """`initial_data` of the two `keys`: an episode's start and its cached next initial state
         (`State.init_data`), in one vectorized call, so that a compiled reset holds one copy of
-        the physics instead of two (a Walker pre-training reset traced and compiled in 10.1 s
-        instead of 12.6 on a CPU, a Humanoid's in 18 s instead of 24)."""
+        the physics instead of two (which traces and compiles faster)."""
         both = jax.vmap(self.initial_data)(keys)
         first, second = (jax.tree.map(lambda a, i=i: a[i], both) for i in (0, 1))
         return first, second

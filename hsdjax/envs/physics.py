@@ -40,8 +40,7 @@ CombineEvents = Callable[[Any, Any], Any]
 # structure and shapes, so the physics of a reset, a step and an evaluation (and of every later
 # program, e.g. a test's) is traced from MJX's Python once instead of once per call site and
 # program. XLA inlines the calls: the compiled program and its results are the same (bitwise,
-# checked on Walker GoalWall). Tracing is about 40% of building a program on a CPU; Walker's task
-# tests took 237 s instead of 261, flat SAC's 111 s instead of 128.
+# checked on Walker GoalWall), and tracing is a large share of building a program on a CPU.
 _mjx_step = jax.jit(mjx.step)
 _mjx_kinematics = jax.jit(mjx.kinematics)
 
