@@ -330,3 +330,40 @@ def test_a_usage_error_is_one_line_naming_the_value_and_the_choices(capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "'ladder'" in err and "'hurdles'" in err
     assert err.startswith("hsdjax train: error:") and "hsdjax train --help" in err
+
+
+def test_a_new_run_refuses_a_directory_of_other_files(tmp_path):
+    """A run would write config.json, metrics.jsonl, tb/ and checkpoints/ among them."""
+    from hsdjax.train.checkpoint import check_run_dir
+
+    mine = tmp_path / "mine"
+    (mine / "data").mkdir(parents=True)
+    (mine / "notes.txt").write_text("mine")
+    for command in (["train", "--method", "sac"], ["pretrain"]):
+        message = _exit_message([*command, "--out", str(mine)])
+        assert f"--out {mine} is not empty and holds no hsdjax run (data, notes.txt)" in message
+    assert sorted(p.name for p in mine.iterdir()) == ["data", "notes.txt"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    check_run_dir(empty, resume=False)
+    (empty / "tb").mkdir()  # leftovers of a run (an interrupted build) do not block a new one
+    check_run_dir(empty, resume=False)
+
+
+def test_a_run_stopped_early_among_user_files_is_not_advised_deleted_whole(tmp_path):
+    out = tmp_path / "run"
+    (out / "tb").mkdir(parents=True)
+    (out / "metrics.jsonl").write_text("{}\n")
+    (out / "config.json").write_text("{}")
+    (out / "my_video.mp4").write_bytes(b"")
+    for resume in ([], ["--resume"]):
+        message = _exit_message(["train", "--method", "sac", *resume, "--out", str(out)])
+        assert "before its first checkpoint" in message
+        assert f"delete {out} to" not in message
+        assert f"delete its files in {out} (config.json, metrics.jsonl, tb)" in message
+        assert "hsdjax did not write (my_video.mp4)" in message
+    # The pipeline restarting such a stage removes the run's files only.
+    assert not pipeline._resume(out)
+    assert [p.name for p in out.iterdir()] == ["my_video.mp4"]
+    message = _exit_message(["train", "--method", "sac", "--out", str(out)])
+    assert "holds no hsdjax run (my_video.mp4)" in message

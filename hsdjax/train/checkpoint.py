@@ -45,6 +45,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -369,6 +370,11 @@ def _goal_space_from_json(d: dict) -> gs.GoalSpace:
 
 # What a run writes into its directory (besides logs): one of these there means a run is in it.
 RUN_FILES = ("config.json", "metrics.jsonl", "checkpoints")
+# Everything a run (and `hsdjax plot`'s default) writes there; any other entry is the user's.
+RUN_OUTPUTS = (
+    *RUN_FILES, "tb", "evaluations.jsonl", "final_evaluation.json", "skill", "curves.png",
+    "curves.json", "metrics.jsonl.tmp", "evaluations.jsonl.tmp",
+)  # fmt: skip
 
 
 def has_checkpoint(run_dir: str | Path) -> bool:
@@ -377,9 +383,43 @@ def has_checkpoint(run_dir: str | Path) -> bool:
     return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
 
 
+def _listing(names: list[str], limit: int = 6) -> str:
+    more = f" and {len(names) - limit} more" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def run_entries(run_dir: str | Path) -> tuple[list[str], list[str]]:
+    """(the entries of `run_dir` a run writes, the others), sorted; ([], []) if it is absent."""
+    out = Path(run_dir)
+    names = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    return [n for n in names if n in RUN_OUTPUTS], [n for n in names if n not in RUN_OUTPUTS]
+
+
+def remove_run_outputs(run_dir: str | Path) -> list[str]:
+    """Deletes what a run wrote into `run_dir` (not the user's files; the directory only if
+    nothing else is left in it); returns the user's entries that were left."""
+    out = Path(run_dir)
+    ours, theirs = run_entries(out)
+    for name in ours:
+        path = out / name
+        shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+    if out.is_dir() and not theirs:
+        out.rmdir()
+    return theirs
+
+
+def _start_again(out: Path, ours: list[str], theirs: list[str]) -> str:
+    """How to clear a run that cannot be resumed, never deleting files it did not write."""
+    if not theirs:
+        return f"delete {out} to start it again"
+    return (f"delete its files in {out} ({', '.join(ours)}) to start it again, keeping the "
+            f"others, which hsdjax did not write ({_listing(theirs)})")  # fmt: skip
+
+
 def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
     """Before anything is built: `--resume` needs a checkpoint in `run_dir`, and a new run needs
-    a directory that holds no run yet (appending to another run's metrics would mix the two)."""
+    a directory that holds no run yet (appending to another run's metrics would mix the two) and
+    nothing else either (a run would write its files among the user's)."""
     if run_dir is None:
         if resume:
             raise ValueError("--resume: no checkpoint found without a run directory")
@@ -392,14 +432,20 @@ def check_run_dir(run_dir: str | Path | None, resume: bool) -> None:
     # nothing to resume, so it does not block a new run either.
     held = [name for name in RUN_FILES if (out / name).exists()
             and (name != "checkpoints" or saved)]  # fmt: skip
+    ours, theirs = run_entries(out)
     stopped_early = (f"the run in {out} stopped before its first checkpoint, so there is nothing "
-                     f"to resume: delete {out} to start it again (--checkpoint-every N saves "
+                     f"to resume: {_start_again(out, ours, theirs)} (--checkpoint-every N saves "
                      "during a run)")  # fmt: skip
     if resume:
         if not saved:
             raise ValueError(f"--resume: {stopped_early}" if held
                              else f"--resume: no checkpoint found under {out}")  # fmt: skip
         return
+    if not held and theirs:
+        raise ValueError(
+            f"--out {out} is not empty and holds no hsdjax run ({_listing(ours + theirs)}): "
+            "choose a new or empty directory"
+        )
     if held and not saved:
         files = ", ".join(held)
         raise ValueError(f"{out} already holds files of a run ({files}): {stopped_early}, or "

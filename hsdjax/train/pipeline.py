@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 from pathlib import Path
 
 from hsdjax import envs as envs_lib
 from hsdjax.train import downstream
-from hsdjax.train.checkpoint import config_changes, has_checkpoint
+from hsdjax.train.checkpoint import config_changes, has_checkpoint, remove_run_outputs
 from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
 from hsdjax.train.pretrain import RESUME_MAY_CHANGE as PRETRAIN_RESUME_MAY_CHANGE
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
@@ -183,11 +182,11 @@ def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
 
 def _resume(run_dir: Path) -> bool:
     """Whether a stage continues from its checkpoint; a stage stopped before its first one
-    starts over, its leftovers (metrics of the lost iterations) removed."""
+    starts over, its leftovers (metrics of the lost iterations) removed, but not files the run
+    did not write (the run then refuses the directory, naming them)."""
     if has_checkpoint(run_dir):
         return True
-    if run_dir.is_dir():
-        shutil.rmtree(run_dir)
+    remove_run_outputs(run_dir)
     return False
 
 
