@@ -93,33 +93,61 @@ class FlatSACConfig:
     """
 
     robot: str = "walker"
+    """The robot: walker or humanoid."""
     task: str = "hurdles"
+    """The benchmark task."""
     preset: str = "custom"
+    """The preset this configuration came from (a label in config.json)."""
     num_envs: int = 1
+    """Task environments per run, stepped in parallel."""
     steps_per_iter: int = 50
+    """Control steps of every environment per iteration."""
     updates_per_iter: int = 50
+    """SAC gradient steps per iteration, after the warm-up."""
     batch_size: int = 256
+    """Transitions per gradient step."""
     iterations: int = 200_000
+    """Iterations of the run (its length; may grow on --resume)."""
     warmup_samples: int = 1_000
+    """Samples of uniform random actions before the policy acts and learning starts."""
     buffer_size: int = 1_000_000
+    """Replay capacity per run, in transitions."""
     storage_dtype: str = "float32"
+    """How replay stores observations: float32 or bfloat16 (half the memory)."""
     hidden: int = 256
+    """Units per hidden layer of the policy and critic."""
     depth: int = 4
+    """Hidden layers of the policy and critic (D2RL)."""
     discount: float = 0.99
+    """Discount per control step."""
     tau: float = 0.005
+    """Polyak rate of the target critic per update."""
     actor_lr: float = 3e-4
+    """Adam learning rate of the policy (published 3e-4; appendix E: 3e-3)."""
     critic_lr: float = 3e-4
+    """Adam learning rate of the twin critic (published 3e-4; appendix E: 3e-3)."""
     alpha_lr: float = 1e-4
+    """Adam learning rate of the entropy temperature (published 1e-4)."""
     init_alpha: float = 0.1
-    target_entropy: float | None = None  # None: -|A|
-    forward_bonus: float = 0.0  # reward += forward_bonus * torso x velocity (training only)
+    """Initial entropy temperature."""
+    target_entropy: float | None = None
+    """Target entropy; None is minus the action dimension."""
+    forward_bonus: float = 0.0
+    """Reward shaping in training only: reward += forward_bonus x torso x velocity (m/s)."""
     matmul_dtype: str = "float32"
-    env_overrides: tuple[tuple[str, Any], ...] = ()  # e.g. (("episode_length", 200),)
-    refresh_period: int = 8  # steps between refreshes of cached resets (0: never refresh)
-    chunk_iterations: int = 100  # iterations per compiled call (logging granularity)
-    eval_every: int = 1000  # iterations between evaluations (0: only at the end)
+    """Matmul input precision: float32, or bfloat16 (float32 accumulation)."""
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Task settings, e.g. (("episode_length", 200),); --env NAME=VALUE."""
+    refresh_period: int = 8
+    """Control steps between refreshes of cached initial states (0: never)."""
+    chunk_iterations: int = 100
+    """Iterations per compiled call: the logging granularity."""
+    eval_every: int = 1000
+    """Iterations between evaluations (0: only at the end); a multiple of chunk_iterations."""
     eval_episodes: int = 50
+    """Deterministic evaluation episodes on the fixed seeds (appendix E: 50)."""
     seed: int = 0
+    """Seed of the first run (run r: seed + r; < 2**32)."""
 
     @property
     def samples_per_iter(self) -> int:

@@ -99,44 +99,77 @@ class HSD3TrainConfig:
     """
 
     robot: str = "walker"
+    """The robot: walker or humanoid."""
     task: str = "hurdles"
+    """The benchmark task."""
     preset: str = "custom"
-    # "hsd3"; "sd" (one goal space: pi_g and a critic, no pi_f); "hsd_bandit" (F uniform in
-    # training, the best arm of a sliding-window bandit over episode returns at evaluation, plain
-    # critic). Which goal spaces each run may use is given per run (`init(key, allowed)`).
+    """The preset this configuration came from (a label in config.json)."""
     method: str = "hsd3"
-    # The critic's goal input: one channel per goal space (appendix E, for HSD-3 and HSD-Bandit)
-    # or "plain" (the published HSD-Bandit's critic, reference 5.2).
+    """hsd3; sd (one goal space: pi_g and a critic, no pi_f); hsd_bandit (goal space uniform in
+    training, the best arm of a sliding-window bandit over episode returns at evaluation). The
+    goal spaces each run may use are given per run (`init(key, allowed)`)."""
     critic_input: str = "channels"
+    """The critic's goal input: one channel per goal space (appendix E) or plain (the published
+    HSD-Bandit's critic)."""
     num_envs: int = 1
+    """Task environments per run, stepped in parallel."""
     steps_per_iter: int = 50
+    """Control steps of every environment per iteration."""
     updates_per_iter: int = 50
+    """High-level gradient steps per iteration, after the warm-up."""
     batch_size: int = 256
+    """Transitions per gradient step."""
     iterations: int = 100_000
+    """Iterations of the run (its length; may grow on --resume)."""
     warmup_samples: int = 10_000
+    """Samples of uniform random high-level actions before learning starts."""
     buffer_size: int = 1_000_000
+    """Replay capacity per run, in transitions."""
     storage_dtype: str = "float32"
-    action_interval: int | None = None  # c; None: 5, PoleBalance 1
+    """How replay stores observations: float32 or bfloat16 (half the memory)."""
+    action_interval: int | None = None
+    """c, control steps per high-level action; None: 5, PoleBalance 1."""
     dense_updates: bool = True
+    """Store every step of an option as a high-level transition (DynE-style), not only its start."""
     hidden: int = 256
+    """Units per hidden layer of the high-level networks."""
     depth: int = 4
+    """Hidden layers of the high-level networks (D2RL)."""
     discount: float = 0.99
+    """Discount per control step."""
     tau: float = 0.005
+    """Polyak rate of the target critic per update."""
     task_lr: float = 3e-4
+    """Adam learning rate of pi_f, the goal-space policy (published Walker 3e-4, Humanoid 1e-4;
+    Table 5: 3e-3 / 1e-3)."""
     subgoal_lr: float = 3e-4
+    """Adam learning rate of pi_g, the subgoal policy (published 3e-4; Table 5: 3e-3)."""
     critic_lr: float = 1e-4
+    """Adam learning rate of the twin critic (published 1e-4; Table 5: 1e-3)."""
     alpha_lr: float = 1e-4
+    """Adam learning rate of both temperatures (published 1e-4; Table 5: 1e-3)."""
     init_alpha_d: float = 1.0
+    """Initial temperature of the goal-space choice."""
     init_alpha_c: float = 1.0
+    """Initial temperature of the subgoals, one per goal space."""
     target_entropy_factor_d: float = 0.5
+    """pi_f's target entropy as a fraction of log(goal spaces)."""
     target_entropy_factor_c: float = 1.0
+    """pi_g's target entropy: minus this per active goal dimension."""
     matmul_dtype: str = "float32"
-    env_overrides: tuple[tuple[str, Any], ...] = ()  # e.g. (("episode_length", 200),)
-    refresh_period: int = 8  # steps between refreshes of cached resets (0: never refresh)
-    chunk_iterations: int = 100  # iterations per compiled call (logging granularity)
-    eval_every: int = 2000  # iterations between evaluations (0: only at the end)
+    """Matmul input precision: float32, or bfloat16 (float32 accumulation)."""
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Task settings, e.g. (("episode_length", 200),); --env NAME=VALUE."""
+    refresh_period: int = 8
+    """Control steps between refreshes of cached initial states (0: never)."""
+    chunk_iterations: int = 100
+    """Iterations per compiled call: the logging granularity."""
+    eval_every: int = 2000
+    """Iterations between evaluations (0: only at the end); a multiple of chunk_iterations."""
     eval_episodes: int = 50
+    """Deterministic evaluation episodes on the fixed seeds (appendix E: 50)."""
     seed: int = 0
+    """Seed of the first run (run r: seed + r; < 2**32)."""
 
     @property
     def samples_per_iter(self) -> int:

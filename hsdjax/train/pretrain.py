@@ -67,37 +67,63 @@ class SkillPretrainConfig:
     """
 
     robot: str = "walker"
+    """The robot: walker or humanoid."""
     preset: str = "custom"
+    """The preset this configuration came from (a label in config.json)."""
     num_envs: int = 20
+    """Pre-training environments stepped in parallel."""
     steps_per_iter: int = 50
+    """Control steps of every environment per iteration (Table 3's samples per iteration are
+    num_envs x steps_per_iter)."""
     updates_per_iter: int = 50
+    """SAC (and controllability) gradient steps per iteration, after the warm-up."""
     batch_size: int = 256
+    """Transitions per gradient step (a total over devices)."""
     iterations: int = 10_000
+    """Iterations of the run (its length; may grow on --resume)."""
     warmup_samples: int = 10_000
+    """Samples of uniform random actions before the policy acts and learning starts."""
     buffer_size: int = 3_000_000
+    """Replay capacity in transitions (a total over devices)."""
     storage_dtype: str = "float32"
-    # The published learning rates; Table 3 gives 1e-3 for all four, 10x these.
+    """How replay stores observations: float32 or bfloat16 (half the memory)."""
     actor_lr: float = 1e-4
+    """Adam learning rate of the skill policy (published 1e-4; Table 3: 1e-3)."""
     critic_lr: float = 1e-4
+    """Adam learning rate of the twin Q-functions (published 1e-4; Table 3: 1e-3)."""
     alpha_lr: float = 1e-4
+    """Adam learning rate of the entropy temperature (published 1e-4; Table 3: 1e-3)."""
     reach_lr: float = 1e-4
+    """Adam learning rate of the controllability Q-function (published 1e-4; Table 3: 1e-3)."""
     init_alpha: float = 0.1
+    """Initial entropy temperature."""
     tau: float = 0.005
+    """Polyak rate of the target networks per update (the published polyak 0.995)."""
     hidden: int = 1024
+    """Units per hidden layer of the policy and Q-networks (D2RL, 4 layers)."""
     matmul_dtype: str = "float32"
-    discount: float | None = None  # None: 1 - 1/horizon (Table 3)
-    env_overrides: tuple[tuple[str, Any], ...] = ()  # e.g. (("ctrl_cost", 0.001),)
-    refresh_period: int = 8  # steps between refreshes of the environments' cached resets
-    chunk_iterations: int = 10  # iterations per compiled call (logging granularity)
-    eval_every: int = 500  # iterations between evaluations (0: only at the end)
-    eval_envs_per_space: int = 50  # deterministic goals per goal space per evaluation (published)
-    controllability_samples: int = 512  # replay states per goal space for the estimate
-    checkpoint_every: int = 1000  # iterations between checkpoints (0: only at the end)
-    # Wall-clock limit in minutes (0: none): the run stops after the first chunk that ends past
-    # it, then evaluates, checkpoints and exports as at the end; `iterations` is then an upper
-    # bound. For "the best skill in N minutes" runs; the logs show where it stopped.
+    """Matmul input precision: float32, or bfloat16 (float32 accumulation)."""
+    discount: float | None = None
+    """Discount; None is 1 - 1/horizon (Table 3)."""
+    env_overrides: tuple[tuple[str, Any], ...] = ()
+    """Pre-training environment settings, e.g. (("ctrl_cost", 0.01),); --env NAME=VALUE."""
+    refresh_period: int = 8
+    """Control steps between refreshes of the environments' cached initial states."""
+    chunk_iterations: int = 10
+    """Iterations per compiled call: the logging granularity."""
+    eval_every: int = 500
+    """Iterations between evaluations (0: only at the end); a multiple of chunk_iterations."""
+    eval_envs_per_space: int = 50
+    """Deterministic evaluation goals per goal space (the published 50)."""
+    controllability_samples: int = 512
+    """Replay states per goal space for the controllability estimate."""
+    checkpoint_every: int = 1000
+    """Iterations between checkpoints (0: only at the end)."""
     time_budget_min: float = 0.0
+    """Wall-clock limit in minutes, compilation included (0: none): the run stops after the first
+    chunk past it, then evaluates, checkpoints and exports as at its end."""
     seed: int = 0
+    """Seed of the run's PRNG key (< 2**32)."""
 
     @property
     def samples_per_iter(self) -> int:
