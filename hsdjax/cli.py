@@ -23,10 +23,12 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 RENDER_STEPS = 200  # `hsdjax render`'s control steps unless --steps (or a task run's episode)
@@ -49,12 +51,18 @@ def _integral(value):
     return value
 
 
-def _config_options(parser: argparse.ArgumentParser, *classes) -> list[str]:
+def _config_options(parser: argparse.ArgumentParser, *owners) -> list[str]:
+    """One option per field of the (config class, {preset: robot -> config}, label) owners; a
+    field of several owners is documented by the first, with each owner's preset values."""
+    from hsdjax.train.config_docs import help_text
+
+    fields = {}
+    for owner in owners:
+        for f in dataclasses.fields(owner[0]):
+            if f.name not in ("robot", "task", "preset", "method", "env_overrides"):
+                fields.setdefault(f.name, (f, []))[1].append(owner)
     names = []
-    fields = {f.name: f for cls in classes for f in dataclasses.fields(cls)}
-    for f in fields.values():
-        if f.name in ("robot", "task", "preset", "method", "env_overrides"):
-            continue
+    for f, field_owners in fields.values():
         is_int = str(f.type) in ("int", "int | None")
         parser.add_argument(
             "--" + f.name.replace("_", "-"),
@@ -62,7 +70,7 @@ def _config_options(parser: argparse.ArgumentParser, *classes) -> list[str]:
             type=(lambda text: _integral(_parse_value(text))) if is_int else _parse_value,
             default=None,
             metavar="INT" if is_int else str(f.type).split(" ")[0].upper(),
-            help=f"override {f.name} (preset value by default)",
+            help=help_text(f.name, field_owners),
         )
         names.append(f.name)
     return names
@@ -354,7 +362,10 @@ def _add_pretrain(p: argparse.ArgumentParser) -> dict:
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     p.add_argument("--env", action="append", metavar="NAME=VALUE",
                    help="environment override, e.g. ctrl_cost=0.001 (repeatable)")  # fmt: skip
-    return {"field_names": _config_options(p, SkillPretrainConfig)}
+    from hsdjax.train.pretrain import preset
+
+    presets = {name: functools.partial(preset, name=name) for name in PRESET_NAMES}
+    return {"field_names": _config_options(p, (SkillPretrainConfig, presets, "pretrain"))}
 
 
 def _add_train(p: argparse.ArgumentParser) -> dict:
@@ -400,7 +411,15 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
         metavar="NAME=VALUE",
         help="environment override, e.g. episode_length=500 (repeatable)",
     )
-    return {"field_names": _config_options(p, HSD3TrainConfig, FlatSACConfig)}
+    from hsdjax.train import flat_sac, hsd3
+
+    def presets(module):  # the Walker's Hurdles: the tasks share every preset value but c
+        return {name: functools.partial(module.preset, name, task="hurdles")
+                for name in module.PRESET_NAMES}  # fmt: skip
+
+    return {"field_names": _config_options(
+        p, (HSD3TrainConfig, presets(hsd3), "HSD-3/SD/HSD-Bandit"),
+        (FlatSACConfig, presets(flat_sac), "SAC"))}  # fmt: skip
 
 
 def _add_report(p: argparse.ArgumentParser) -> dict:
@@ -569,12 +588,29 @@ def main(argv=None) -> int:
         if name == command:
             extra = add_options(p)
     args = parser.parse_args(argv)
+    show_warning = warnings.formatwarning
+    warnings.formatwarning = _one_line_warnings(args.command, show_warning)
     try:
         return COMMANDS[args.command][3](args, **extra)
     except (ValueError, OSError) as e:  # bad input or paths: the message names the value
         if os.environ.get("HSDJAX_TRACEBACK", "0") not in ("", "0"):
             raise
         raise SystemExit(f"hsdjax {args.command}: {e}") from None
+    finally:
+        warnings.formatwarning = show_warning
+
+
+def _one_line_warnings(command: str, default):
+    """hsdjax's own warnings as one line each ("hsdjax pretrain: warning: ..."), without the
+    file, line and source line (the message names what it is about); others as before."""
+    package = Path(__file__).resolve().parent
+
+    def format_warning(message, category, filename, lineno, line=None):
+        if Path(filename).resolve().is_relative_to(package):
+            return f"hsdjax {command}: warning: {message}\n"
+        return default(message, category, filename, lineno, line)
+
+    return format_warning
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ import json
 import os
 import re
 import shutil
+import sys
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -204,21 +205,63 @@ class Checkpointer:
         """The config JSON of the latest complete checkpoint whose config can be read: a damaged
         latest step falls back to the one before, as `restore` does."""
         steps = self._require_steps()
+        _quiet_closed_loop_callbacks()
         for step, previous in zip(steps[:-1], steps[1:], strict=True):
             try:
                 return self._read_json(step, "config")
             except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
                 warnings.warn(
-                    f"could not read the config of checkpoint step {step} "
-                    f"({type(e).__name__}: {e}); falling back to step {previous}",
+                    f"could not read the config of checkpoint step {step} in {self.directory} "
+                    f"({_short_error(e)}); falling back to step {previous}",
                     stacklevel=2,
                 )
         try:
             return self._read_json(steps[-1], "config")
         except Exception as e:  # noqa: BLE001 - the oldest step too: nothing to resume from
-            raise ValueError(
-                f"no readable checkpoint config in {self.directory} ({type(e).__name__}: {e})"
+            raise CheckpointError(
+                f"no readable checkpoint config in {self.directory} (tried steps {steps}): "
+                f"step {steps[-1]} ({_short_error(e)})"
             ) from e
+
+    def _probe(self, step: int) -> None:
+        """Reads the smallest array of `step`'s state: a damaged state (its OCDBT manifest cut
+        short, say) fails here at once, where `restore` would fail after the run compiled."""
+        layout = self._read_json(step, "layout")
+        leaves = {}
+        for name, (shape, dtype) in layout.items():
+            try:
+                leaves[name] = jax.ShapeDtypeStruct(tuple(shape), jnp.dtype(dtype))
+            except TypeError:  # a dtype numpy does not name: not needed for the probe
+                continue
+        leaves = {n: x for n, x in leaves.items() if x.size > 0}
+        if not leaves:
+            return
+        name = min(leaves, key=lambda n: leaves[n].size)
+        item = ocp.args.PyTreeRestore(item={name: leaves[name]}, partial_restore=True)
+        # A checkpointer of its own: the manager keeps the handler of its first restore.
+        reader = ocp.Checkpointer(ocp.PyTreeCheckpointHandler())
+        try:
+            reader.restore(self.directory / str(step) / "state", args=item)
+        finally:
+            reader.close()
+
+    def require_readable(self) -> None:
+        """CheckpointError unless some complete step's state can be read (see `_probe`)."""
+        if not supports_partial_restore():
+            return
+        steps = self._require_steps()
+        _quiet_closed_loop_callbacks()
+        failed = []
+        for step in steps:
+            try:
+                self._probe(step)
+                return
+            except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
+                failed.append((step, e))
+        raise CheckpointError(
+            f"no checkpoint in {self.directory} could be restored (tried steps {steps}): "
+            f"{_failures(failed[:1])}"
+        ) from failed[0][1]
 
     def restore(self, template: Any, skip: Callable[[str], bool] | None = None) -> Any:
         """The latest checkpoint, in the structure, dtypes and shardings of `template`.
@@ -240,8 +283,9 @@ class Checkpointer:
             for n, x in zip(names, leaves, strict=True)
             if np.size(x) > 0 and n not in skipped
         }
-        first_error: Exception | None = None
-        for i, step in enumerate(steps):
+        _quiet_closed_loop_callbacks()
+        failed: list[tuple[int, Exception]] = []  # said once, where a step is read or none is
+        for step in steps:
             try:
                 saved_layout = self._read_json(step, "layout")
                 saved_layout = _unskipped(saved_layout, skipped)
@@ -261,13 +305,7 @@ class Checkpointer:
             except _LayoutMismatch as e:
                 raise ValueError(str(e)) from None
             except Exception as e:  # noqa: BLE001 - damaged step: try the previous one
-                first_error = first_error or e
-                if i + 1 < len(steps):
-                    warnings.warn(
-                        f"could not restore checkpoint step {step} ({type(e).__name__}: {e}); "
-                        f"falling back to step {steps[i + 1]}",
-                        stacklevel=2,
-                    )
+                failed.append((step, e))
                 continue
             out = []
             for n, x in zip(names, leaves, strict=True):
@@ -281,11 +319,18 @@ class Checkpointer:
                     raise ValueError(f"restored {n} has {r.shape} {r.dtype}, expected "
                                      f"{np.shape(x)} {x.dtype}")  # fmt: skip
                 out.append(r)
+            if failed:
+                warnings.warn(
+                    f"could not restore the checkpoint in {self.directory} at "
+                    f"{_failures(failed)}; falling back to step {step}",
+                    stacklevel=2,
+                )
             self.restored_step = step
             return jax.tree_util.tree_unflatten(treedef, out)
-        raise RuntimeError(
-            f"no checkpoint in {self.directory} could be restored (tried steps {steps})"
-        ) from first_error
+        raise CheckpointError(
+            f"no checkpoint in {self.directory} could be restored (tried steps {steps}): "
+            f"{_failures(failed[:1])}"
+        ) from failed[0][1]
 
     def __enter__(self) -> Checkpointer:
         return self
@@ -296,6 +341,49 @@ class Checkpointer:
 
 class _LayoutMismatch(Exception):
     pass
+
+
+class CheckpointError(OSError):
+    """No checkpoint on disk could be read (each step's files damaged)."""
+
+
+def _short_error(e: Exception) -> str:
+    """The error without tensorstore's spec dumps (tens of lines of JSON per leaf)."""
+    text = str(e).split(" [tensorstore_spec", 1)[0].strip()
+    text = " ".join(text.split())
+    return f"{type(e).__name__}: {text[:400]}{'...' if len(text) > 400 else ''}"
+
+
+def _failures(failed: list[tuple[int, Exception]]) -> str:
+    return "; ".join(f"step {step} ({_short_error(e)})" for step, e in failed)
+
+
+def _is_closed_loop_callback(unraisable) -> bool:
+    """A tensorstore read that ended after orbax closed the event loop of a failed restore."""
+    if unraisable.exc_type is not RuntimeError or str(unraisable.exc_value) != (
+        "Event loop is closed"
+    ):
+        return False
+    tb, names = unraisable.exc_traceback, set()
+    while tb is not None:
+        names.add(tb.tb_frame.f_code.co_name)
+        tb = tb.tb_next
+    return "call_soon_threadsafe" in names
+
+
+def _quiet_closed_loop_callbacks() -> None:
+    """Drops those callbacks' errors (one traceback per leaf left unread, printed from
+    tensorstore's threads); every other unraisable exception goes to the hook as before."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_hsdjax_quiet", False):
+        return
+
+    def hook(unraisable):
+        if not _is_closed_loop_callback(unraisable):
+            previous(unraisable)
+
+    hook._hsdjax_quiet = True
+    sys.unraisablehook = hook
 
 
 def supports_partial_restore() -> bool:
@@ -485,11 +573,16 @@ def check_resume(
     ckpt: Checkpointer, config_json: dict, may_change: tuple[str, ...], iterations: int
 ) -> dict:
     """Refuses, before anything compiles, a --resume with no checkpoint, with a configuration
-    other than the checkpoint's (but for `may_change`), or with fewer `iterations` than the
-    checkpoint already has (it would train nothing and rewrite config.json to say less); `ckpt`
-    is closed when it refuses. Returns the checkpoint's saved config."""
+    other than the checkpoint's (but for `may_change`), with fewer `iterations` than the
+    checkpoint already has (it would train nothing and rewrite config.json to say less), or
+    whose every checkpoint is unreadable; `ckpt` is closed when it refuses. Returns the
+    checkpoint's saved config."""
     step = ckpt.latest_step()
-    saved = {} if step is None else ckpt.saved_config()
+    try:
+        saved = {} if step is None else ckpt.saved_config()
+    except CheckpointError:
+        ckpt.close()
+        raise
     problem = None
     if step is None:
         problem = f"--resume: no complete checkpoint under {ckpt.directory.parent}"
@@ -503,6 +596,11 @@ def check_resume(
     if problem is not None:
         ckpt.close()
         raise ValueError(problem)
+    try:  # before the run compiles for a restore that cannot succeed
+        ckpt.require_readable()
+    except CheckpointError:
+        ckpt.close()
+        raise
     return saved
 
 
