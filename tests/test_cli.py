@@ -284,10 +284,11 @@ def test_integer_options_take_integral_floats():
     import argparse
 
     from hsdjax.cli import _config_options
-    from hsdjax.train.pretrain import SkillPretrainConfig
+    from hsdjax.train.pretrain import SkillPretrainConfig, preset
 
     parser = argparse.ArgumentParser()
-    _config_options(parser, SkillPretrainConfig)
+    presets = {"smoke": lambda robot: preset(robot, "smoke")}
+    _config_options(parser, (SkillPretrainConfig, presets, "pretrain"))
     args = parser.parse_args(["--iterations", "1e6", "--batch-size", "2.5", "--discount", "1e0"])
     assert args.iterations == 1_000_000 and type(args.iterations) is int
     assert args.batch_size == 2.5  # not integral: left for the config's check to name
