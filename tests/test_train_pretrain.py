@@ -698,3 +698,33 @@ def test_skill_playback_follows_the_pretraining_goals(smoke):
     assert 0 <= ep.score <= 8 and "goals reached in 8 steps" in ep.description
     with pytest.raises(ValueError, match="steps=0 must be a positive integer"):
         playback.record_skill(skill, steps=0)
+
+
+@pytest.mark.parametrize("bootstrap_goal", ["same", "next"])
+def test_goal_switch_successor(bootstrap_goal):
+    # At a goal that ends without a reset, the stored successor is the same physics state under
+    # the old goal ("same": its relative goal continues the old one) or under the next goal
+    # ("next", as published: it is the obs the next transition starts from). Horizon 2: goals
+    # switch every other step; reset_interval 50 keeps the physics going.
+    config = preset("walker", "smoke", num_envs=4, steps_per_iter=6, buffer_size=64,
+                    batch_size=8, warmup_samples=10**6, bootstrap_goal=bootstrap_goal,
+                    env_overrides=(("horizon", 2), ("reset_interval", 50)))  # fmt: skip
+    trainer = make_pretrain(config, devices=jax.devices()[:1])
+    ts = trainer.init_jit(jax.random.PRNGKey(0))
+    ts = ts.replace(
+        replay=ts.replay.replace(insert_pos=ts.replay.insert_pos[0], size=ts.replay.size[0]),
+        key=ts.key[0],
+    )
+    ts, _ = jax.jit(trainer.collect)(ts)
+    rows = {k: np.asarray(v[:24]).reshape(6, 4, -1) for k, v in ts.replay.data.items()}
+    obs, nxt = rows["obs"], rows["next_obs"]
+    p = trainer.env.spec.proprio_size
+    np.testing.assert_allclose(nxt[:-1, :, :p], obs[1:, :, :p], atol=1e-6)  # same physics
+    switched = (rows["goal_done"][:-1, :, 0] > 0) & (rows["terminal"][:-1, :, 0] == 0)
+    assert switched.sum() >= 4
+    same_goal_part = np.isclose(nxt[:-1, :, p:], obs[1:, :, p:], atol=1e-6).all(-1)
+    assert same_goal_part[~switched].all()  # within a goal both are the next obs
+    if bootstrap_goal == "next":
+        assert same_goal_part[switched].all()
+    else:
+        assert not same_goal_part[switched].any()

@@ -56,6 +56,9 @@ Array = jax.Array
 DATA_AXIS = "data"
 
 
+BOOTSTRAP_GOALS = ("same", "next")
+
+
 @dataclasses.dataclass(frozen=True)
 class SkillPretrainConfig:
     """Everything that defines a pre-training run. `PRESETS` holds the named ones.
@@ -105,6 +108,9 @@ class SkillPretrainConfig:
     """Matmul input precision: float32, or bfloat16 (float32 accumulation)."""
     discount: float | None = None
     """Discount; None is 1 - 1/horizon (Table 3)."""
+    bootstrap_goal: str = "same"
+    """Where a goal ends without a reset, the critic bootstraps from the successor state under the
+    goal just pursued (same) or under the next goal (next, as the published code)."""
     env_overrides: tuple[tuple[str, Any], ...] = ()
     """Pre-training environment settings, e.g. (("ctrl_cost", 0.01),); --env NAME=VALUE."""
     refresh_period: int = 8
@@ -135,6 +141,7 @@ class SkillPretrainConfig:
 
     def validate(self) -> None:
         check_choice("robot", self.robot, envs_lib.ROBOTS)
+        check_choice("bootstrap_goal", self.bootstrap_goal, BOOTSTRAP_GOALS)
         positive = [
             "num_envs", "steps_per_iter", "updates_per_iter", "batch_size", "iterations",
             "buffer_size", "hidden", "refresh_period", "chunk_iterations",
@@ -401,11 +408,17 @@ class Pretrainer:
             policy = self.sac.act(ts.sac.actor_params, obs, k_pol)
             action = jnp.where(warm, random, policy)
             nxt = jax.vmap(env.step)(states, action)
+            successor = nxt.next_obs
+            if cfg.bootstrap_goal == "next":  # the same physics state, the next goal's input
+                switched = ((nxt.done > 0) & (nxt.reset == 0))[:, None]
+                successor = jax.tree.map(
+                    lambda a, b: jnp.where(switched, a, b), nxt.obs, nxt.next_obs
+                )
             transition = {
                 "obs": obs,
                 "action": action,
                 "reward": nxt.reward,
-                "next_obs": policy_input(nxt.next_obs),
+                "next_obs": policy_input(successor),
                 "terminal": nxt.terminal,
                 "reached": nxt.info["reached"],
                 # A goal cut short by the random resample could still have been reached: R
