@@ -7,13 +7,16 @@
 #   ab_appendix   zeta 0.01, learning rates 1e-3 (Table 3)
 #   ab_zeta       zeta 0.001 (published), learning rates 1e-3
 #   ab_published  zeta 0.001, learning rates 1e-4 (published; the presets' defaults)
-# The A/B runs get AB_MIN minutes each (compilation included, the same for all three), one after
-# the other on the same card, shortened so that all three end within DEADLINE_MIN of the job's
+#   ab_next_goal  as ab_published, bootstrapping goal switches from the next goal's input
+#                 (--bootstrap-goal next, as the published code)
+# ARMS picks the A/B arms (default all four).
+# The A/B runs get AB_MIN minutes each (compilation included, the same for every arm), one after
+# the other on the same card, shortened so that all of them end within DEADLINE_MIN of the job's
 # start (each run costs about AB_OVERHEAD_MIN more: start-up, last evaluation, export). Each
 # run's directory lands in OUT as it goes.
 #   bash experiments/gpu_walker_skills.sh OUT
 # Start it with `setsid ... &` and pack OUT every 30 s (experiments/README.md has the command).
-# A CPU check: PRESET=smoke FULL_MIN=0.2 AB_MIN=0.1 DEADLINE_MIN=3 EVAL_EVERY=3 bash ...
+# A CPU check: PRESET=smoke FULL_MIN=0.2 AB_MIN=0.6 DEADLINE_MIN=4 EVAL_EVERY=3 bash ...
 set -u
 out=${1:?usage: gpu_walker_skills.sh OUT}
 full_min=${FULL_MIN:-13}
@@ -40,16 +43,24 @@ pretrain() {  # pretrain NAME BUDGET_MIN ARGS...
 }
 
 [ "$full_min" != 0 ] && pretrain full "$full_min"
-runs=3
-[ "${AB_CONCURRENT:-0}" = 1 ] && runs=1  # all three share the card for the same wall clock
+arms=${ARMS:-ab_appendix ab_zeta ab_published ab_next_goal}
+runs=$(echo $arms | wc -w)
+[ "${AB_CONCURRENT:-0}" = 1 ] && runs=1  # all arms share the card for the same wall clock
 ab=$(python3 -c "
 left = $deadline_min - ($(date +%s) - $start) / 60
 print(round(min($ab_min, left / $runs - $overhead_min), 2))")
 if python3 -c "import sys; sys.exit(not $ab >= 0.5)"; then
-  amp=""; [ "$runs" = 1 ] && amp="&"
-  eval pretrain ab_appendix "$ab" --env ctrl_cost=0.01 $table3_lr $AB_ARGS "$amp"
-  eval pretrain ab_zeta "$ab" $table3_lr $AB_ARGS "$amp"
-  eval pretrain ab_published "$ab" $AB_ARGS "$amp"
+  amp=""; [ "${AB_CONCURRENT:-0}" = 1 ] && amp="&"
+  for arm in $arms; do
+    case $arm in
+      ab_appendix) extra="--env ctrl_cost=0.01 $table3_lr" ;;
+      ab_zeta) extra=$table3_lr ;;
+      ab_published) extra="" ;;
+      ab_next_goal) extra="--bootstrap-goal next" ;;
+      *) echo "unknown arm $arm"; continue ;;
+    esac
+    eval pretrain "$arm" "$ab" $extra $AB_ARGS "$amp"
+  done
   wait
 else
   echo "== $(date +%T) no time left for the A/B ($ab min per run)"
