@@ -31,7 +31,18 @@ import time
 import warnings
 from pathlib import Path
 
+EXIT_STATUS = """exit status: 0 done (also a --resume of a run that is already complete); 2 a usage
+error (an unknown command or option, an option missing or malformed, a value not among its
+choices, options that do not go together), in one line with the command's --help; 1 any other
+error (a bad value, a missing or damaged file, a run directory in the wrong state), in one line
+naming it (HSDJAX_TRACEBACK=1 shows the traceback); 130 interrupted (Ctrl-C), saying where the
+run's last checkpoint is."""
+
 RENDER_STEPS = 200  # `hsdjax render`'s control steps unless --steps (or a task run's episode)
+
+
+class UsageError(ValueError):
+    """A command line that is malformed or contradicts itself: exit status 2, as argparse's."""
 
 
 def _parse_value(text: str):
@@ -80,7 +91,7 @@ def _name_values(args, option: str, items: list[str] | None) -> dict:
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise SystemExit(f"hsdjax {args.command}: {option} expects NAME=VALUE, got {item!r}")
+            raise UsageError(f"{option} expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
         out[name] = _parse_value(value)
     return out
@@ -91,6 +102,7 @@ def _env_overrides(args) -> dict:
 
 
 def cmd_pretrain(args, field_names: list[str]) -> int:
+    from hsdjax.train.checkpoint import RunComplete
     from hsdjax.train.pretrain import preset, pretrain
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
@@ -102,7 +114,11 @@ def cmd_pretrain(args, field_names: list[str]) -> int:
     print(f"pre-training {config.robot} ({config.preset}): {config.total_samples:,} samples, "
           f"{config.iterations * config.updates_per_iter:,} updates of batch {config.batch_size}, "
           f"{config.num_envs} environments", flush=True)  # fmt: skip
-    result = pretrain(config, out_dir=args.out, resume=args.resume)
+    try:
+        result = pretrain(config, out_dir=args.out, resume=args.resume)
+    except RunComplete as e:
+        print(f"hsdjax pretrain: {e}")
+        return 0
     if result.evaluation is not None:
         success = result.evaluation["success"]
         print(f"done in {result.wall_clock_s:.0f} s: mean success {float(success.mean()):.2f} "
@@ -138,17 +154,18 @@ def _shipped_skill(robot: str) -> str:
 
 def cmd_train(args, field_names: list[str]) -> int:
     from hsdjax.train import downstream
+    from hsdjax.train.checkpoint import RunComplete
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
     env_overrides = _env_overrides(args)
     skill = None
     if args.method == "sac" and args.skills is not None:
-        raise SystemExit("hsdjax train: --method sac trains without skills; drop --skills")
+        raise UsageError("--method sac trains without skills; drop --skills")
     if args.method != "sac":
         skill = _skill_dir(args.skills) if args.skills is not None else _shipped_skill(args.robot)
     spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
     if args.goal_spaces is not None and not spaces:  # as `pipeline --tasks ,`: not the default
-        raise SystemExit(f"hsdjax train: no goal spaces given (--goal-spaces {args.goal_spaces!r})")
+        raise UsageError(f"no goal spaces given (--goal-spaces {args.goal_spaces!r})")
 
     def make(**extra):
         return downstream.make_config(
@@ -167,7 +184,11 @@ def cmd_train(args, field_names: list[str]) -> int:
         f"{run.total_samples:,} samples, {run.num_envs} environments each",
         flush=True,
     )
-    result = downstream.train(config, out_dir=args.out, resume=args.resume)
+    try:
+        result = downstream.train(config, out_dir=args.out, resume=args.resume)
+    except RunComplete as e:
+        print(f"hsdjax train: {e}")
+        return 0
     if result.evaluations:
         means = result.evaluations[-1]["return_mean"]
         print(f"done in {result.wall_clock_s:.0f} s: final mean return per run "
@@ -214,7 +235,8 @@ def cmd_pipeline(args) -> int:
 def cmd_plot(args) -> int:
     from hsdjax.train.plots import plot_run
 
-    print(plot_run(args.run, args.out))
+    png = plot_run(args.run, args.out)
+    print(f"{png} (the plotted series in {png.with_suffix('.json')})")
     return 0
 
 
@@ -269,11 +291,11 @@ def cmd_render(args) -> int:
             return _render_run(args)
         for name in ("run_index", "episode", "skills"):
             if getattr(args, name) not in (None, 0):
-                raise ValueError(f"--{name.replace('_', '-')} goes with --run DIR")
+                raise UsageError(f"--{name.replace('_', '-')} goes with --run DIR")
         robot = args.robot or "walker"
         if args.overview:
             if args.task is not None:
-                raise SystemExit("hsdjax render: --overview draws every task; drop --task")
+                raise UsageError("--overview draws every task; drop --task")
             if Path(args.out).suffix and Path(args.out).suffix.lower() != ".png":
                 raise ValueError(f"--overview writes a .png or a directory, not {args.out!r}")
             result = render.overview(robot, args.out, width=args.width, height=args.height,
@@ -303,10 +325,10 @@ def _render_run(args) -> int:
     from hsdjax.train.compiled import FAST_COMPILE
 
     if args.overview:
-        raise ValueError("--overview draws the tasks after reset; drop it with --run")
+        raise UsageError("--overview draws the tasks after reset; drop it with --run")
     for name in ("robot", "task"):
         if getattr(args, name) is not None:
-            raise ValueError(f"--{name} comes from the run in {args.run}; drop it")
+            raise UsageError(f"--{name} comes from the run in {args.run}; drop it")
     render.check_output(args.out)
     render.check_size(width=args.width, height=args.height)
     if args.steps is not None and args.steps < 1:
@@ -476,7 +498,9 @@ def _add_pipeline(p: argparse.ArgumentParser) -> dict:
 
 def _add_plot(p: argparse.ArgumentParser) -> dict:
     p.add_argument("run", help="run directory with metrics.jsonl")
-    p.add_argument("--out", default=None, help="PNG path (default RUN/curves.png)")
+    p.add_argument("--out", default=None,
+                   help="PNG path (default RUN/curves.png); the series go to the .json of "
+                   "the same name beside it")  # fmt: skip
     return {}
 
 
@@ -570,12 +594,15 @@ COMMANDS = {
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = _Parser(
-        prog="hsdjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+        prog="hsdjax", description=__doc__, epilog=EXIT_STATUS,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )  # fmt: skip
+    parser.add_argument("--version", action="version", version=f"hsdjax {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     # Only the command being run gets its options: they import JAX, MJX and the trainers (about
     # 4 s), which `hsdjax --help` and a mistyped command need not wait for. The top-level parser
-    # has no options but -h, so the first word that is not an option is the command.
+    # has no options but -h and --version, so the first word that is not an option is the
+    # command.
     command = next((a for a in argv if not a.startswith("-")), None)
     extra = {}
     for name, (help_text, description, add_options, _) in COMMANDS.items():
@@ -583,6 +610,7 @@ def main(argv=None) -> int:
             name,
             help=help_text,
             description=description or help_text,
+            epilog=EXIT_STATUS,
             formatter_class=_HelpWithDefaults,
         )
         if name == command:
@@ -590,14 +618,48 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     show_warning = warnings.formatwarning
     warnings.formatwarning = _one_line_warnings(args.command, show_warning)
+    traceback = os.environ.get("HSDJAX_TRACEBACK", "0") not in ("", "0")
     try:
         return COMMANDS[args.command][3](args, **extra)
-    except (ValueError, OSError) as e:  # bad input or paths: the message names the value
-        if os.environ.get("HSDJAX_TRACEBACK", "0") not in ("", "0"):
+    except UsageError as e:
+        if traceback:
+            raise
+        sub.choices[args.command].error(str(e))
+    except (ValueError, OSError, FloatingPointError) as e:  # the message names the value
+        if traceback:
             raise
         raise SystemExit(f"hsdjax {args.command}: {e}") from None
+    except KeyboardInterrupt:
+        if traceback:
+            raise
+        print(f"hsdjax {args.command}: interrupted{_interrupted(args)}", file=sys.stderr)
+        raise SystemExit(130) from None
     finally:
         warnings.formatwarning = show_warning
+
+
+def _version() -> str:
+    """The installed distribution's version, else the package's own (a source checkout)."""
+    from importlib import metadata
+
+    import hsdjax
+
+    try:
+        return metadata.version("hsdjax")
+    except metadata.PackageNotFoundError:
+        return hsdjax.__version__
+
+
+def _interrupted(args) -> str:
+    """What an interrupted command leaves: for a run, its last checkpoint and how to go on."""
+    if args.command in ("pretrain", "train"):
+        from hsdjax.train.checkpoint import resume_advice
+
+        return f"; {resume_advice(args.out)}"
+    if args.command == "pipeline":
+        return (f"; `hsdjax pipeline --out {args.out}` with the same options continues (finished "
+                "stages are kept, the others resume from their last checkpoints)")  # fmt: skip
+    return ""
 
 
 def _one_line_warnings(command: str, default):

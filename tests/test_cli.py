@@ -3,20 +3,31 @@ anything compiles (the runs themselves are tested through `hsdjax.train.downstre
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hsdjax.cli import main
 from hsdjax.train import pipeline
 
 
-def _exit_message(argv) -> str:
-    with pytest.raises(SystemExit) as e:
+def _exit_message(argv, status: int | None = None) -> str:
+    """What a failing command says: SystemExit's message (status 1), or for a usage error the
+    line argparse's way prints to stderr (status 2); `status`: the exit status it must have."""
+    err = io.StringIO()
+    with pytest.raises(SystemExit) as e, contextlib.redirect_stderr(err):
         main(argv)
-    return str(e.value)
+    if isinstance(e.value.code, int):
+        message, code = err.getvalue(), e.value.code
+    else:
+        message, code = str(e.value), 1
+    assert status is None or code == status, (code, message)
+    return message
 
 
 def test_train_errors_name_the_bad_value(tmp_path):
@@ -217,8 +228,8 @@ def test_train_env_overrides_go_on_top_of_the_presets(tmp_path, monkeypatch):
     assert dict(seen[-1].run.env_overrides) == {"episode_length": 20, "num_obstacles": 3}
     assert main(["train", "--method", "sac", "--env", "episode_length=50", "--out", out]) == 0
     assert dict(seen[-1].run.env_overrides) == {"episode_length": 50}
-    assert "hsdjax train: --env expects NAME=VALUE" in _exit_message(
-        ["train", "--method", "sac", "--env", "episode_length", "--out", out]
+    assert "hsdjax train: error: --env expects NAME=VALUE" in _exit_message(
+        ["train", "--method", "sac", "--env", "episode_length", "--out", out], status=2
     )
 
 
@@ -368,3 +379,112 @@ def test_a_run_stopped_early_among_user_files_is_not_advised_deleted_whole(tmp_p
     assert [p.name for p in out.iterdir()] == ["my_video.mp4"]
     message = _exit_message(["train", "--method", "sac", "--out", str(out)])
     assert "holds no hsdjax run (my_video.mp4)" in message
+
+
+# -- runs that are complete, of the other command, interrupted; exit statuses ----------------
+
+
+def _checkpointed_run(run: Path, step: int, config_json: dict) -> Path:
+    from hsdjax.train.checkpoint import Checkpointer
+
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps(config_json))
+    with Checkpointer(run / "checkpoints") as ckpt:
+        ckpt.save(step, {"iteration": np.int32(step), "w": np.zeros(3, np.float32)}, config_json)
+    return run
+
+
+def _sac_config():
+    from hsdjax.train import downstream
+
+    return downstream.make_config("sac", preset="smoke")  # what `hsdjax train --method sac` runs
+
+
+def test_resume_of_a_complete_run_says_so_and_leaves_it(tmp_path, capsys):
+    from hsdjax.train.pretrain import preset
+
+    config = preset("walker", "smoke")
+    run = _checkpointed_run(tmp_path / "skills", config.iterations, config.to_json())
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    assert main(["pretrain", "--resume", "--out", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert f"hsdjax pretrain: {run} is complete: its checkpoint is at iteration 6 of 6" in out
+    assert "a larger --iterations continues it" in out
+    assert {p: p.stat().st_mtime_ns for p in run.rglob("*")} == before  # nothing rewritten
+    sac = _sac_config()
+    task = _checkpointed_run(tmp_path / "sac", sac.run.iterations, sac.to_json())
+    assert main(["train", "--method", "sac", "--resume", "--out", str(task)]) == 0
+    assert f"{task} is complete" in capsys.readouterr().out
+    assert not (task / "metrics.jsonl").exists()
+
+
+def test_resume_with_the_other_command_names_the_kind_of_run(tmp_path):
+    from hsdjax.train.pretrain import preset
+
+    skills = _checkpointed_run(tmp_path / "skills", 3, preset("walker", "smoke").to_json())
+    message = _exit_message(["train", "--method", "sac", "--resume", "--out", str(skills)], 1)
+    assert f"{skills} holds a skill pre-training run" in message and "not a task run" in message
+    assert "different configuration" not in message
+    task = _checkpointed_run(tmp_path / "sac", 3, _sac_config().to_json())
+    message = _exit_message(["pretrain", "--resume", "--out", str(task)], 1)
+    assert f"{task} holds a task run (sac on hurdles" in message
+    assert "not a skill pre-training run" in message
+
+
+def test_an_interrupt_is_one_line_saying_where_the_last_checkpoint_is(tmp_path, monkeypatch):
+    import sys
+
+    import hsdjax.train.pretrain  # noqa: F401 - the module, reached through sys.modules
+
+    def interrupted(config, out_dir, resume):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sys.modules["hsdjax.train.pretrain"], "pretrain", interrupted)
+    from hsdjax.train.pretrain import preset
+
+    run = _checkpointed_run(tmp_path / "run", 3, preset("walker", "smoke").to_json())
+    message = _exit_message(["pretrain", "--resume", "--out", str(run)], status=130)
+    assert message == (f"hsdjax pretrain: interrupted; the last checkpoint in {run} is "
+                       "iteration 3: --resume continues from it\n")  # fmt: skip
+    fresh = tmp_path / "fresh"
+    message = _exit_message(["pretrain", "--out", str(fresh)], status=130)
+    assert message.endswith(f"nothing was written to {fresh} yet: the same command starts it "
+                            "again\n")  # fmt: skip
+    (fresh / "checkpoints").mkdir(parents=True)  # a run interrupted before its first save
+    (fresh / "metrics.jsonl").write_text("{}\n")
+    message = _exit_message(["pretrain", "--out", str(fresh)], status=130)
+    assert f"no checkpoint in {fresh} yet, so nothing to resume: delete {fresh}" in message
+
+
+def test_exit_status_is_2_for_usage_and_1_for_everything_else(capsys):
+    usage = [
+        ["train", "--method", "sac", "--task", "ladder", "--out", "never"],  # argparse's
+        ["train", "--method", "sac", "--env", "episode_length", "--out", "never"],
+        ["train", "--method", "sac", "--skills", SKILL, "--out", "never"],
+        ["pipeline", "--train-override", "buffer_size", "--out", "never"],
+        ["render", "--overview", "--task", "gaps", "--out", "never.png"],
+        ["render", "--episode", "3", "--out", "never.png"],
+    ]
+    for argv in usage:
+        message = _exit_message(argv, status=2)
+        assert message.startswith(f"hsdjax {argv[0]}: error: ") and message.count("\n") == 1
+        assert message.endswith(f"(see hsdjax {argv[0]} --help)\n")
+    for argv in (["train", "--method", "sac", "--batch-size", "-3", "--out", "never"],
+                 ["report", "nowhere", "--out", "never"], ["rollout", "--envs", "0"]):  # fmt: skip
+        assert _exit_message(argv, status=1).startswith(f"hsdjax {argv[0]}: ")
+    assert not Path("never").exists()
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "exit status: 0 done" in text and "2 a usage error" in text
+    assert "1 any other error" in text and "130 interrupted (Ctrl-C)" in text
+
+
+def test_version(capsys):
+    import hsdjax
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out == f"hsdjax {hsdjax.__version__}\n"

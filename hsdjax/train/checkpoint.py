@@ -569,6 +569,43 @@ def config_changes(saved: dict, current: dict, may_change: tuple[str, ...] = ())
     return diff(saved, current, "")
 
 
+class RunComplete(ValueError):
+    """`--resume` of a run whose checkpoint is already at its last iteration."""
+
+
+def _run_kind(config_json: dict) -> str:
+    """What a run's config JSON describes, with the command that continues such a run."""
+    if "method" in config_json:
+        return (f"a task run ({config_json.get('method')} on {config_json.get('task')}; "
+                "`hsdjax train ... --resume` continues it)")  # fmt: skip
+    return ("a skill pre-training run (`hsdjax pretrain ... --resume` continues it; "
+            "`hsdjax train --skills` takes its skill)")  # fmt: skip
+
+
+def last_checkpoint(run_dir: str | Path) -> int | None:
+    """The newest step in `run_dir/checkpoints` with all its items, read from the directory
+    names alone (no orbax manager: for messages, e.g. after an interrupt)."""
+    ckpt = Path(run_dir) / "checkpoints"
+    names = [p.name for p in ckpt.iterdir()] if ckpt.is_dir() else []
+    for step in sorted((int(n) for n in names if n.isdigit()), reverse=True):
+        items = [ckpt / str(step) / item for item in _ITEMS]
+        if all(d.is_dir() and any(d.iterdir()) for d in items):
+            return step
+    return None
+
+
+def resume_advice(run_dir: str | Path) -> str:
+    """What a run stopped now (interrupted, say) leaves: its last checkpoint and how to go on."""
+    out = Path(run_dir)
+    step = last_checkpoint(out)
+    if step is not None:
+        return f"the last checkpoint in {out} is iteration {step}: --resume continues from it"
+    ours, theirs = run_entries(out)
+    if not any((out / name).exists() for name in RUN_FILES if name != "checkpoints"):
+        return f"nothing was written to {out} yet: the same command starts it again"
+    return f"no checkpoint in {out} yet, so nothing to resume: {_start_again(out, ours, theirs)}"
+
+
 def check_resume(
     ckpt: Checkpointer, config_json: dict, may_change: tuple[str, ...], iterations: int
 ) -> dict:
@@ -583,15 +620,24 @@ def check_resume(
     except CheckpointError:
         ckpt.close()
         raise
-    problem = None
+    problem, run_dir = None, ckpt.directory.parent
     if step is None:
-        problem = f"--resume: no complete checkpoint under {ckpt.directory.parent}"
+        problem = f"--resume: no complete checkpoint under {run_dir}"
+    elif ("method" in saved) != ("method" in config_json):  # the other command's run
+        problem = f"--resume: {run_dir} holds {_run_kind(saved)}, not {_run_kind(config_json)}"
     elif diff := config_changes(saved, config_json, may_change):
         problem = f"--resume with a different configuration (fields {diff})"
     elif step > iterations:
         problem = (
-            f"--resume: {ckpt.directory.parent} is already at iteration {step}, past "
+            f"--resume: {run_dir} is already at iteration {step}, past "
             f"--iterations {iterations}: nothing to train (a larger --iterations continues it)"
+        )
+    elif step == iterations:
+        ckpt.close()
+        raise RunComplete(
+            f"{run_dir} is complete: its checkpoint is at iteration {step} of {iterations}, "
+            "so there is nothing to train and its files are left as they are (a larger "
+            "--iterations continues it)"
         )
     if problem is not None:
         ckpt.close()

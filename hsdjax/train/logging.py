@@ -3,7 +3,8 @@
     out_dir/config.json     the run's configuration, written when the logger is created
     out_dir/metrics.jsonl   one JSON object per record (appended: a resumed run adds to it,
                             after dropping the records past its checkpoint)
-    out_dir/tb/             TensorBoard event files (tensorboardX), step = record["samples"]
+    out_dir/tb/             TensorBoard event files (tensorboardX), step = record["samples"]; a
+                            resumed run's file hides (purges) the events past its checkpoint
 
 Numbers in metrics.jsonl are floats (ints stay ints); a non-finite value is written as null so
 every line is strict JSON. A missing key never raises: the progress line shows what is there.
@@ -128,6 +129,20 @@ def drop_records_after(path: str | Path, iteration: int) -> None:
     tmp.replace(path)
 
 
+def _last_samples(path: Path) -> int:
+    """The most samples of a JSONL log's records (0 for none): a resumed run's TensorBoard step."""
+    last = 0
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        samples = rec.get("samples") if isinstance(rec, dict) else None
+        if isinstance(samples, int | float) and not isinstance(samples, bool):
+            last = max(last, int(samples))
+    return last
+
+
 class RunLogger:
     """Writes records to metrics.jsonl and TensorBoard and prints progress (see module doc)."""
 
@@ -139,19 +154,28 @@ class RunLogger:
         resumed_at: int | None = None,
     ):
         """`resumed_at`: the iteration of the checkpoint a resumed run starts from (its later
-        records in metrics.jsonl are dropped; TensorBoard keeps its events)."""
+        records in metrics.jsonl are dropped, and TensorBoard's events past its samples are
+        purged)."""
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.progress = progress
         (self.out_dir / "config.json").write_text(json.dumps(config_json, indent=1, default=str))
+        purge_step = None
         if resumed_at is not None:
             drop_records_after(self.out_dir / "metrics.jsonl", resumed_at)
+            # TensorBoard hides the events at or after a restart's step: those past the
+            # checkpoint's samples, which the resumed run logs again.
+            purge_step = _last_samples(self.out_dir / "metrics.jsonl") + 1
         self._metrics = open(self.out_dir / "metrics.jsonl", "a")  # noqa: SIM115
         self._tb = None
         try:
             from tensorboardX import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.out_dir / "tb"))
+            # A resume's own file name: tensorboardX names files by the second, and one opened
+            # in the same second would overwrite the first (TensorBoard reads them in name order).
+            suffix = "" if resumed_at is None else f".resumed-at-{resumed_at:012d}"
+            self._tb = SummaryWriter(str(self.out_dir / "tb"), purge_step=purge_step,
+                                     filename_suffix=suffix)  # fmt: skip
         except ImportError:
             warnings.warn("tensorboardX is not installed: no TensorBoard logs", stacklevel=2)
         self._t0 = time.perf_counter()

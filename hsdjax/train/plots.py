@@ -4,9 +4,9 @@
 - evaluation success rate per goal space (one thin line each, the mean bold),
 - controllability per goal space (same style),
 - training reward per step and the critic loss,
-and writes the plotted series to `curves.json` next to the PNG. Runs without evaluation records
-get only the training panels. Needs matplotlib (the `plot` extra); uses its Agg canvas directly,
-so it does not change the process-wide matplotlib backend.
+and writes the plotted series beside the PNG, under its name (`curves.png` -> `curves.json`).
+Runs without evaluation records get only the training panels. Needs matplotlib (the `plot`
+extra); uses its Agg canvas directly, so it does not change the process-wide matplotlib backend.
 """
 
 from __future__ import annotations
@@ -123,7 +123,8 @@ def _heatmap(ax, evals: dict, key: str) -> None:
 
 
 def plot_run(run_dir: str | Path, out_png: str | Path | None = None) -> Path:
-    """Draws the run's curves to `out_png` (default run_dir/curves.png); returns its path."""
+    """Draws the run's curves to `out_png` (default run_dir/curves.png) and their series to the
+    .json of the same name; returns the PNG's path."""
     from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -204,5 +205,6 @@ def plot_run(run_dir: str | Path, out_png: str | Path | None = None) -> Path:
             "controllability": {k: _json_list(v) for k, v in evals["controllability"].items()},
             "controllability_mean": _json_list(evals["controllability_mean"]),
         }
-    (out_png.parent / "curves.json").write_text(json.dumps(curves, indent=1))
+    # Named after the PNG, so that two plots in one folder keep their own series.
+    out_png.with_suffix(".json").write_text(json.dumps(curves, indent=1))
     return out_png
