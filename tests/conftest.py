@@ -110,3 +110,18 @@ def compilation_cache(tmp_path_factory):
     for name, value in old.items():
         jax.config.update(name, value)
     compilation_cache.reset_cache()
+
+
+@pytest.fixture(scope="module")
+def skill_dir(tmp_path_factory):
+    """A tiny untrained Walker skill (16 units), exported by the pre-training exporter."""
+    import jax
+    import jax.numpy as jnp
+
+    from hsdjax.train.checkpoint import export_skill
+    from hsdjax.train.pretrain import make_pretrain, preset
+
+    trainer = make_pretrain(preset("walker", "smoke", hidden=16))
+    obs = jnp.zeros((1, trainer.sac.obs_dim))
+    actor_params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)  # no critic: faster
+    return export_skill(tmp_path_factory.mktemp("skill") / "skill", trainer, actor_params)

@@ -38,14 +38,6 @@ pytestmark = [
 NAMES = gs.subset_names(gs.walker_goal_space())
 
 
-@pytest.fixture(scope="module")
-def skill_dir(tmp_path_factory):
-    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
-    obs = jnp.zeros((1, trainer.sac.obs_dim))
-    actor_params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)
-    return export_skill(tmp_path_factory.mktemp("skill") / "skill", trainer, actor_params)
-
-
 def _train(config, out, resume=False):
     # The options of test_train_hsd3.py's run, so that its compiled programs serve these too.
     with contextlib.redirect_stdout(io.StringIO()):

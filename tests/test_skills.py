@@ -12,18 +12,7 @@ import pytest
 
 from hsdjax import skills
 from hsdjax.cli import main
-from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, export_skill, load_skill
-from hsdjax.train.pretrain import make_pretrain
-from hsdjax.train.pretrain import preset as pretrain_preset
-
-
-@pytest.fixture(scope="module")
-def tiny_skill(tmp_path_factory):
-    """An untrained 16-unit Walker skill as `hsdjax pretrain` exports it."""
-    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
-    obs = jnp.zeros((1, trainer.sac.obs_dim))
-    params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)
-    return export_skill(tmp_path_factory.mktemp("run") / "skill", trainer, params)
+from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, load_skill
 
 
 def _ship(skill_dir, root, robot="walker", dtype="float32"):
@@ -53,11 +42,11 @@ def test_no_shipped_skill_names_the_way_to_make_one(tmp_path, monkeypatch):
         main(["train", "--method", "hsd3", "--out", str(tmp_path / "run")])
 
 
-def test_shipped_skill_loads_and_is_the_train_default(tiny_skill, tmp_path, monkeypatch, capsys):
+def test_shipped_skill_loads_and_is_the_train_default(skill_dir, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(skills, "_ROOT", tmp_path)
-    dest = _ship(tiny_skill, tmp_path)
+    dest = _ship(skill_dir, tmp_path)
     assert skills.shipped() == ("walker",)
-    loaded, original = skills.load("walker"), load_skill(tiny_skill)
+    loaded, original = skills.load("walker"), load_skill(skill_dir)
     for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(original.params), strict=True):
         np.testing.assert_array_equal(a, b)
     assert skills.evaluation("walker")["success_mean"] == 0.25
@@ -68,10 +57,10 @@ def test_shipped_skill_loads_and_is_the_train_default(tiny_skill, tmp_path, monk
     assert "using the shipped walker skill" in line and "mean success 0.25" in line
 
 
-def test_bfloat16_weights_load_as_float32(tiny_skill, tmp_path):
-    dest = _ship(tiny_skill, tmp_path, dtype="bfloat16")
-    original, half = load_skill(tiny_skill), load_skill(dest)
-    assert (dest / POLICY_FILE).stat().st_size < 0.6 * (tiny_skill / POLICY_FILE).stat().st_size
+def test_bfloat16_weights_load_as_float32(skill_dir, tmp_path):
+    dest = _ship(skill_dir, tmp_path, dtype="bfloat16")
+    original, half = load_skill(skill_dir), load_skill(dest)
+    assert (dest / POLICY_FILE).stat().st_size < 0.6 * (skill_dir / POLICY_FILE).stat().st_size
     for a, b in zip(jax.tree.leaves(half.params), jax.tree.leaves(original.params), strict=True):
         assert a.dtype == jnp.float32
         np.testing.assert_array_equal(a, np.asarray(b, jnp.bfloat16).astype(np.float32))
@@ -79,8 +68,8 @@ def test_bfloat16_weights_load_as_float32(tiny_skill, tmp_path):
     np.testing.assert_allclose(half.act(obs), original.act(obs), atol=0.02)
 
 
-def test_a_skill_declaring_another_weight_dtype_is_refused(tiny_skill, tmp_path):
-    dest = _ship(tiny_skill, tmp_path)
+def test_a_skill_declaring_another_weight_dtype_is_refused(skill_dir, tmp_path):
+    dest = _ship(skill_dir, tmp_path)
     meta = json.loads((dest / SKILL_FILE).read_text())
     meta["network"]["param_dtype"] = "float16"
     (dest / SKILL_FILE).write_text(json.dumps(meta))

@@ -23,9 +23,8 @@ import pytest
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax.agents import hierarchy as hier
-from hsdjax.train import downstream, make_pretrain
-from hsdjax.train import preset as pretrain_preset
-from hsdjax.train.checkpoint import export_skill, load_skill
+from hsdjax.train import downstream
+from hsdjax.train.checkpoint import load_skill
 from hsdjax.train.hsd3 import (
     EVAL_SEED,
     FAST_COMPILE,
@@ -192,15 +191,6 @@ def test_config_presets_and_validation():
 
 
 # -- a smoke run -------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def skill_dir(tmp_path_factory):
-    """A tiny untrained skill, exported by the pre-training exporter and loaded back."""
-    trainer = make_pretrain(pretrain_preset("walker", "smoke", hidden=16))
-    obs = jnp.zeros((1, trainer.sac.obs_dim))
-    actor_params = trainer.sac.actor.init(jax.random.PRNGKey(0), obs)  # no critic: faster
-    return export_skill(tmp_path_factory.mktemp("skill") / "skill", trainer, actor_params)
 
 
 @pytest.fixture(scope="module")
