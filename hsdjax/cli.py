@@ -114,16 +114,29 @@ def cmd_pretrain(args, field_names: list[str]) -> int:
     print(f"pre-training {config.robot} ({config.preset}): {config.total_samples:,} samples, "
           f"{config.iterations * config.updates_per_iter:,} updates of batch {config.batch_size}, "
           f"{config.num_envs} environments", flush=True)  # fmt: skip
+    label = f"[{config.robot}/{config.preset}] "
     try:
-        result = pretrain(config, out_dir=args.out, resume=args.resume)
+        result, took = _timed(args, label, lambda: pretrain(config, args.out, args.resume))
     except RunComplete as e:
         print(f"hsdjax pretrain: {e}")
         return 0
     if result.evaluation is not None:
         success = result.evaluation["success"]
-        print(f"done in {result.wall_clock_s:.0f} s: mean success {float(success.mean()):.2f} "
-              f"over 31 goal spaces; outputs in {args.out}")  # fmt: skip
+        print(f"done in {took}: mean success {float(success.mean()):.2f} over 31 goal spaces; "
+              f"outputs in {args.out}")  # fmt: skip
     return 0
+
+
+def _timed(args, label: str, run) -> tuple:
+    """`run()` with a compilation notice (`hsdjax.train.logging`), and how long the command
+    took: "161 s (48 s of it compiling)", from its start, as the user waited."""
+    from hsdjax.train.logging import compilation_notice, compile_seconds
+
+    compiled = compile_seconds()
+    with compilation_notice(label):
+        result = run()
+    wall, compiled = time.perf_counter() - args.started_s, compile_seconds() - compiled
+    return result, f"{wall:.0f} s ({compiled:.0f} s of it compiling)"
 
 
 def _skill_dir(path: str) -> str:
@@ -155,6 +168,7 @@ def _shipped_skill(robot: str) -> str:
 def cmd_train(args, field_names: list[str]) -> int:
     from hsdjax.train import downstream
     from hsdjax.train.checkpoint import RunComplete
+    from hsdjax.train.logging import run_label
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
     env_overrides = _env_overrides(args)
@@ -184,15 +198,17 @@ def cmd_train(args, field_names: list[str]) -> int:
         f"{run.total_samples:,} samples, {run.num_envs} environments each",
         flush=True,
     )
+    label = f"[{run_label(config.to_json())}] "
     try:
-        result = downstream.train(config, out_dir=args.out, resume=args.resume)
+        train = lambda: downstream.train(config, out_dir=args.out, resume=args.resume)  # noqa: E731
+        result, took = _timed(args, label, train)
     except RunComplete as e:
         print(f"hsdjax train: {e}")
         return 0
     if result.evaluations:
         means = result.evaluations[-1]["return_mean"]
-        print(f"done in {result.wall_clock_s:.0f} s: final mean return per run "
-              f"{[round(m, 3) for m in means]}; outputs in {args.out}")  # fmt: skip
+        print(f"done in {took}: final mean return per run {[round(m, 3) for m in means]}; "
+              f"outputs in {args.out}")  # fmt: skip
     return 0
 
 
@@ -592,6 +608,7 @@ COMMANDS = {
 
 
 def main(argv=None) -> int:
+    started_s = time.perf_counter()  # before the command's imports, which the user waits for
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = _Parser(
         prog="hsdjax", description=__doc__, epilog=EXIT_STATUS,
@@ -616,6 +633,7 @@ def main(argv=None) -> int:
         if name == command:
             extra = add_options(p)
     args = parser.parse_args(argv)
+    args.started_s = started_s
     show_warning = warnings.formatwarning
     warnings.formatwarning = _one_line_warnings(args.command, show_warning)
     traceback = os.environ.get("HSDJAX_TRACEBACK", "0") not in ("", "0")

@@ -382,8 +382,8 @@ class DownstreamResult:
     config: DownstreamConfig
     state: Any  # batched over the R runs
     evaluation: dict[str, np.ndarray] | None  # last evaluation, (R, episodes) per key
-    # This call's evaluations and wall clock (of a resumed run: since the resume; evaluations.jsonl
-    # holds every evaluation of the run).
+    # This call's evaluations and wall clock, compilation included (of a resumed run: since the
+    # resume; evaluations.jsonl holds every evaluation of the run).
     evaluations: list[dict]
     out_dir: Path | None
     wall_clock_s: float
@@ -439,6 +439,7 @@ def train(
     """
     from hsdjax.train import logging as run_logging
 
+    t_start = time.perf_counter()  # wall_clock_s: compilation included, as the user waits
     # The driver's own fields do not enter the compiled programs.
     driver_fields = ("checkpoint_every", "time_budget_min")
     if multirun is not None and (
@@ -484,7 +485,6 @@ def train(
 
     evaluations: list[dict] = []
     last_eval = None
-    t_start = time.perf_counter()
     try:
         calls = driver.chunks(
             mr.chunk_call, state, iteration_of=iteration_of, iterations=run_cfg.iterations,

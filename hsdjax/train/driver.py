@@ -17,6 +17,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from hsdjax.train.logging import compile_seconds
+
 
 @dataclasses.dataclass(frozen=True)
 class ChunkDone:
@@ -24,7 +26,8 @@ class ChunkDone:
 
     iteration: int  # iterations done after this chunk
     length: int  # iterations in this chunk
-    seconds: float  # wall-clock of the call, stats transfer included
+    seconds: float  # wall-clock of the call, stats transfer included, compilation not
+    compile_seconds: float  # JAX's tracing and compilation inside the call (the first one's)
     stats: dict  # the chunk's metrics, on the host
     out_of_time: bool  # the time budget ran out: this chunk is the last
     last: bool  # the schedule ended or the time budget ran out
@@ -47,7 +50,8 @@ def chunks(
 ) -> Iterator[tuple[Any, ChunkDone]]:
     """Calls `chunk` until `iterations` are done or `time_budget_min` has passed (0: no budget),
     yielding the new state and a `ChunkDone` after each call. The budget is checked after a
-    chunk, so the run stops at the first chunk that ends past it (compilation counts).
+    chunk, so the run stops at the first chunk that ends past it (compilation counts). A
+    `ChunkDone`'s `seconds` leave the call's compilation out (`compile_seconds`).
 
     Chunks end on multiples of `chunk_iterations` (and at `iterations`), also after a resume
     from elsewhere (a run extended past its short last chunk), so evaluations every multiple of
@@ -57,13 +61,16 @@ def chunks(
     it = iteration_of(state)
     while it < iterations:
         length = min(chunk_iterations - it % chunk_iterations, iterations - it)
-        t0 = clock()
+        t0, compiled = clock(), compile_seconds()
         state, stats = chunk(state, length)
         stats = jax.device_get(stats)
-        now = clock()
+        now, compiled = clock(), compile_seconds() - compiled
         it = iteration_of(state)
-        seconds, out_of_time = now - t0, bool(budget_s) and now - t_start >= budget_s
-        yield state, ChunkDone(it, length, seconds, stats, out_of_time,
+        out_of_time = bool(budget_s) and now - t_start >= budget_s
+        # Rates and ETAs from the run time: a first chunk's compilation would make them a
+        # fraction of the real ones.
+        seconds = max(now - t0 - compiled, 1e-6)
+        yield state, ChunkDone(it, length, seconds, compiled, stats, out_of_time,
                                out_of_time or it >= iterations)  # fmt: skip
         if out_of_time:
             return

@@ -12,9 +12,11 @@ every line is strict JSON. A missing key never raises: the progress line shows w
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -27,6 +29,106 @@ PROGRESS_METRICS = (
     ("eval/success_mean", "success"),
     ("eval/controllability_mean", "ctrl"),
 )
+
+
+# What JAX reports of its compilation through jax.monitoring: tracing, lowering, XLA.
+COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+
+
+class SpanUnion:
+    """The length of a union of time spans, added one by one (overlaps counted once)."""
+
+    def __init__(self):
+        self.total = 0.0
+        self._spans: list[tuple[float, float]] = []  # disjoint
+
+    def add(self, start: float, end: float) -> None:
+        if end <= start:
+            return
+        kept, lo, hi, overlap = [], start, end, 0.0
+        for a, b in self._spans:
+            if b < start or a > end:
+                kept.append((a, b))
+            else:  # disjoint spans: their overlaps with [start, end] do not overlap
+                overlap += max(0.0, min(b, end) - max(a, start))
+                lo, hi = min(lo, a), max(hi, b)
+        self.total += (end - start) - overlap
+        self._spans = [*kept, (lo, hi)]
+
+
+class _CompileClock:
+    """Seconds this process has spent compiling: the union of JAX's compile spans (a trace
+    nested in another counts once)."""
+
+    def __init__(self):
+        import jax.monitoring
+
+        self._union = SpanUnion()
+        self._lock = threading.Lock()
+        self.on_start: Any = None  # called once, as the next compilation starts
+        jax.monitoring.register_event_time_span_listener(self._span)
+        jax.monitoring.register_scalar_listener(self._started)
+
+    @property
+    def total(self) -> float:
+        return self._union.total
+
+    def _span(self, event: str, start: float, end: float, **_) -> None:
+        if event in COMPILE_EVENTS:
+            with self._lock:
+                self._union.add(start, end)
+
+    def _started(self, event: str, value: float, **_) -> None:  # a span's start time
+        if event in COMPILE_EVENTS and self.on_start is not None:
+            announce, self.on_start = self.on_start, None
+            announce()
+
+
+_clock: _CompileClock | None = None
+
+
+def _compile_clock() -> _CompileClock:
+    global _clock
+    if _clock is None:
+        _clock = _CompileClock()
+    return _clock
+
+
+def compile_seconds() -> float:
+    """Seconds of tracing and XLA compilation in this process so far (counted from the first
+    call of this, of `compilation_notice` or of a `RunLogger`)."""
+    return _compile_clock().total
+
+
+_notice: dict | None = None  # the run of `compilation_notice`, for its RunLogger
+
+
+@contextlib.contextmanager
+def compilation_notice(label: str = "", stream=None):
+    """Around a run's setup and loop (e.g. `pretrain(...)`): prints `label` + "compiling ..."
+    when JAX starts compiling, and the run's first progress line is preceded by how long the
+    compilation took (`RunLogger`): the silent minute before the first chunk ends, explained."""
+    global _notice
+    if _notice is not None:  # inside another one (a pipeline's stage): that one says it
+        yield _notice
+        return
+    clock = _compile_clock()  # listening from now
+    notice = _notice = {"compile_s": compile_seconds(), "said": False}
+
+    def announce():
+        notice["said"] = True
+        print(f"{label}compiling (JAX tracing and XLA; no progress until the first chunk "
+              "ends) ...", file=stream or sys.stdout, flush=True)  # fmt: skip
+
+    clock.on_start = announce
+    try:
+        yield notice
+    finally:
+        _notice, clock.on_start = None, None
 
 
 def _number(v: Any) -> float | int | None:
@@ -143,6 +245,16 @@ def _last_samples(path: Path) -> int:
     return last
 
 
+def run_label(config_json: dict) -> str:
+    """ "walker/smoke" for a pre-training run, "walker/hurdles sac (smoke)" for a task run."""
+    robot, preset = config_json.get("robot", ""), config_json.get("preset", "")
+    if "method" in config_json:
+        run = config_json.get("run") if isinstance(config_json.get("run"), dict) else {}
+        preset = f" ({run['preset']})" if run.get("preset") else ""
+        return f"{robot}/{config_json.get('task', '')} {config_json['method']}{preset}"
+    return f"{robot}/{preset}".strip("/")
+
+
 class RunLogger:
     """Writes records to metrics.jsonl and TensorBoard and prints progress (see module doc)."""
 
@@ -152,10 +264,12 @@ class RunLogger:
         config_json: dict,
         progress: bool = True,
         resumed_at: int | None = None,
+        clock=time.perf_counter,
     ):
         """`resumed_at`: the iteration of the checkpoint a resumed run starts from (its later
         records in metrics.jsonl are dropped, and TensorBoard's events past its samples are
         purged)."""
+        self._now = clock
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.progress = progress
@@ -178,17 +292,20 @@ class RunLogger:
                                      filename_suffix=suffix)  # fmt: skip
         except ImportError:
             warnings.warn("tensorboardX is not installed: no TensorBoard logs", stacklevel=2)
-        self._t0 = time.perf_counter()
-        self._last_time: float | None = None
-        self._last_done: int | None = None
+        self._t0 = self._now()
+        self._notice = _notice  # the compilation_notice around this run, if any
+        self._last_time, self._last_done = self._t0, 0
+        self._last_compile = compile_seconds()
         self._iter_times: list[float] = []  # seconds per iteration, one entry per record
-        self._label = f"{config_json.get('robot', '')}/{config_json.get('preset', '')}".strip("/")
+        self._label = run_label(config_json)
 
     def log(self, record: dict, done_iters: int, total_iters: int) -> None:
         """Appends `record`; `done_iters` of `total_iters` iterations of this call are done."""
-        now = time.perf_counter()
+        now, compiled = self._now(), compile_seconds()
         rec = _clean(record)
         rec.setdefault("wall_s", now - self._t0)
+        if compiled - self._last_compile >= 0.01:  # since the last record
+            rec.setdefault("compile_s", compiled - self._last_compile)
         self._metrics.write(json.dumps(rec) + "\n")
         self._metrics.flush()
         step = rec.get("samples")
@@ -198,30 +315,35 @@ class RunLogger:
                 if isinstance(v, int | float) and k not in ("samples",):
                     self._tb.add_scalar(k, v, global_step=step)
             self._tb.flush()
-        self._update_timing(rec, now, done_iters)
+        self._update_timing(now, compiled, done_iters)
         if self.progress:
+            notice = self._notice
+            if notice is not None and notice["said"]:  # once: how long the silence was
+                notice["said"] = False
+                spent = compiled - notice["compile_s"]
+                print(f"{self._prefix()}compiled in {spent:.0f} s", file=sys.stdout, flush=True)
             print(self.progress_line(rec, done_iters, total_iters), file=sys.stdout, flush=True)
 
-    def _update_timing(self, rec: dict, now: float, done_iters: int) -> None:
-        prev_done = self._last_done if self._last_done is not None else 0
-        n = done_iters - prev_done
+    def _prefix(self) -> str:
+        return f"[{self._label}] " if self._label else ""
+
+    def _update_timing(self, now: float, compiled: float, done_iters: int) -> None:
+        """Seconds per iteration since the last record: evaluation and checkpoints included,
+        compilation not (it is done once, not per iteration)."""
+        n = done_iters - self._last_done
         if n > 0:
-            if self._last_time is None:
-                # The first chunk includes compilation: use its own run time, not the wall time.
-                chunk_s = rec.get("chunk_s")
-                dt = chunk_s if isinstance(chunk_s, int | float) else now - self._t0
-            else:
-                dt = now - self._last_time  # includes evaluation and checkpointing
-            self._iter_times.append(dt / n)
-        self._last_time, self._last_done = now, done_iters
+            dt = (now - self._last_time) - (compiled - self._last_compile)
+            self._iter_times.append(max(dt, 0.0) / n)
+        self._last_time, self._last_done, self._last_compile = now, done_iters, compiled
 
     def eta_seconds(self, done_iters: int, total_iters: int) -> float:
-        """Remaining iterations times the mean time per iteration so far (first chunk excluded
-        once there are others: it holds the compilation)."""
-        times = self._iter_times[1:] or self._iter_times
-        if not times:
+        """Remaining iterations times the mean time per iteration so far (compilation out)."""
+        remaining = max(total_iters - done_iters, 0)
+        if remaining == 0:
+            return 0.0
+        if not self._iter_times:
             return float("nan")
-        return max(total_iters - done_iters, 0) * sum(times) / len(times)
+        return remaining * sum(self._iter_times) / len(self._iter_times)
 
     def progress_line(self, rec: dict, done_iters: int, total_iters: int) -> str:
         it = rec.get("iteration")
@@ -232,8 +354,7 @@ class RunLogger:
             parts = [f"it {done_iters}/{total_iters}"]
         if total_iters > 0:
             parts[0] += f" ({100.0 * done_iters / total_iters:.0f}%)"
-        if self._label:
-            parts[0] = f"[{self._label}] {parts[0]}"
+        parts[0] = self._prefix() + parts[0]
         for key, fmt in (
             ("samples", lambda v: f"{_si(v)} samples"),
             ("env_steps_per_s", lambda v: f"{_si(v)} env steps/s"),

@@ -23,6 +23,7 @@ stops and names the fields, instead of reporting runs made with other settings.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from pathlib import Path
@@ -31,6 +32,7 @@ from hsdjax import envs as envs_lib
 from hsdjax.train import downstream
 from hsdjax.train.checkpoint import config_changes, has_checkpoint, remove_run_outputs
 from hsdjax.train.config_checks import check_choice, check_ints, check_time_budget
+from hsdjax.train.logging import compilation_notice
 from hsdjax.train.pretrain import RESUME_MAY_CHANGE as PRETRAIN_RESUME_MAY_CHANGE
 from hsdjax.train.pretrain import SkillPretrainConfig, pretrain
 from hsdjax.train.pretrain import preset as pretrain_preset
@@ -180,6 +182,11 @@ def preset(name: str, robot: str = "walker", **overrides) -> PipelineConfig:
     return config
 
 
+def _notice(progress: bool):
+    """A stage's "compiling ..." line and its time (`logging.compilation_notice`)."""
+    return compilation_notice() if progress else contextlib.nullcontext()
+
+
 def _resume(run_dir: Path) -> bool:
     """Whether a stage continues from its checkpoint; a stage stopped before its first one
     starts over, its leftovers (metrics of the lost iterations) removed, but not files the run
@@ -235,14 +242,16 @@ def run_pipeline(config: PipelineConfig, out_dir: str | Path, progress: bool = T
                      downstream.RESUME_MAY_CHANGE)  # fmt: skip
     if not skills_done:
         print(f"== pre-training {config.robot} skills ({config.pretrain_preset})", flush=True)
-        pretrain(pretrain_config, out_dir=skills, resume=_resume(skills), progress=progress)
+        with _notice(progress):
+            pretrain(pretrain_config, out_dir=skills, resume=_resume(skills), progress=progress)
     for run_dir, train_config in train_configs.items():
         if finished[run_dir]:
             continue
         task, method = train_config.run.task, train_config.method
         print(f"== {method} on {task} ({config.seeds} seeds, {config.train_preset})", flush=True)
-        downstream.train(train_config, out_dir=run_dir, resume=_resume(run_dir),
-                         progress=progress)  # fmt: skip
+        with _notice(progress):
+            downstream.train(train_config, out_dir=run_dir, resume=_resume(run_dir),
+                             progress=progress)  # fmt: skip
     runs = list(train_configs)
     # Time budgets stop methods at different samples; the paper compares them at equal samples.
     result = report(runs, out / "report", equal_samples=config.train_time_budget_min > 0)
