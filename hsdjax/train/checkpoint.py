@@ -574,12 +574,21 @@ class RunComplete(ValueError):
 
 
 def _run_kind(config_json: dict) -> str:
-    """What a run's config JSON describes, with the command that continues such a run."""
+    """What a run's config JSON describes."""
     if "method" in config_json:
-        return (f"a task run ({config_json.get('method')} on {config_json.get('task')}; "
-                "`hsdjax train ... --resume` continues it)")  # fmt: skip
-    return ("a skill pre-training run (`hsdjax pretrain ... --resume` continues it; "
-            "`hsdjax train --skills` takes its skill)")  # fmt: skip
+        return f"a task run ({config_json.get('method')} on {config_json.get('task')})"
+    return "a skill pre-training run"
+
+
+def _other_kind(saved: dict, run_dir: Path) -> str:
+    """--resume with the other command: what the directory holds and what continues it."""
+    if "method" in saved:
+        go_on = f"`hsdjax train ... --resume --out {run_dir}` continues it"
+    else:
+        go_on = (f"`hsdjax pretrain ... --resume --out {run_dir}` continues it, and "
+                 f"`hsdjax train --skills {run_dir}` trains with its skill")  # fmt: skip
+    other = "a skill pre-training run" if "method" in saved else "a task run"
+    return f"--resume: {run_dir} holds {_run_kind(saved)}, not {other}: {go_on}"
 
 
 def last_checkpoint(run_dir: str | Path) -> int | None:
@@ -624,7 +633,7 @@ def check_resume(
     if step is None:
         problem = f"--resume: no complete checkpoint under {run_dir}"
     elif ("method" in saved) != ("method" in config_json):  # the other command's run
-        problem = f"--resume: {run_dir} holds {_run_kind(saved)}, not {_run_kind(config_json)}"
+        problem = _other_kind(saved, run_dir)
     elif diff := config_changes(saved, config_json, may_change):
         problem = f"--resume with a different configuration (fields {diff})"
     elif step > iterations:
