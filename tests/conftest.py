@@ -55,6 +55,7 @@ if not os.environ.get("HSDJAX_TEST_FULL_OPT") and not os.environ.get(_PROBED):
 # instead of one finishing a long group alone; the short modules come last and fill in.
 HEAVY_FIRST = (
     "test_downstream", "test_train_hsd3", "test_train_pretrain", "test_pretrain_env",
+    "test_skill_learns",
     "test_data_parallel", "test_train_flat_sac", "test_hsd3", "test_robots", "test_tasks",
 )  # fmt: skip
 
