@@ -281,8 +281,9 @@ def test_resume_matches_uninterrupted_run(sd_star, tmp_path, monkeypatch):
         raise Built  # past the configuration check: nothing need compile again
 
     monkeypatch.setattr(downstream, "make_multirun", built)
-    with pytest.raises(Built):
-        downstream.train(dataclasses.replace(sparser, skill=str(moved)), out_dir=killed,
+    longer = dataclasses.replace(sparser, run=dataclasses.replace(sparser.run, iterations=9))
+    with pytest.raises(Built):  # (a longer run: the killed one is complete now)
+        downstream.train(dataclasses.replace(longer, skill=str(moved)), out_dir=killed,
                          resume=True, progress=False)  # fmt: skip
     saved = json.loads((out / "config.json").read_text())
     assert saved["skill_digest"] == skill_digest(moved) == skill_digest(result.config.skill)
