@@ -428,5 +428,6 @@ def test_playback_replays_the_evaluated_episodes(multi, tmp_path, capsys):
     from PIL import Image
 
     assert Image.open(png).size == (64 * 6, 48)
-    with pytest.raises(SystemExit, match="--task comes from the run"):
+    with pytest.raises(SystemExit) as e:  # a usage error: argparse's status and one line
         main([*args, "--task", "stairs"])
+    assert e.value.code == 2 and "--task comes from the run" in capsys.readouterr().err
