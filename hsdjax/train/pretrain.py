@@ -709,6 +709,7 @@ def pretrain(
     `DRIVER_FIELDS` (e.g. resuming in the same process), to reuse its compiled programs instead
     of tracing them again.
     """
+    t_start = time.perf_counter()  # the run's wall clock includes building and compiling it
     from hsdjax.train import logging as run_logging
     from hsdjax.train.checkpoint import (
         Checkpointer,
@@ -749,7 +750,7 @@ def pretrain(
     controllability = trainer.controllability_jit
     names = gs.subset_names(trainer.env.goal_space)
 
-    t_start, last_eval, last_ctrl = time.perf_counter(), None, None
+    last_eval, last_ctrl = None, None
     it = start_iter = int(state.iteration)
     calls = driver.chunks(chunk, state, iteration_of=lambda s: int(s.iteration),
                           iterations=config.iterations, chunk_iterations=config.chunk_iterations,
