@@ -154,10 +154,7 @@ def _shipped_skill(robot: str) -> str:
     """The package's skill for `robot` (`hsdjax.skills`), said in the command's first line."""
     from hsdjax import skills
 
-    try:
-        directory = skills.path(robot)
-    except ValueError as e:
-        raise SystemExit(f"hsdjax train: {e}") from None
+    directory = skills.path(robot)  # a ValueError: main() says it in one line
     mean = skills.evaluation(robot).get("success_mean")
     reach = f", mean success {mean:.2f} over its goal spaces" if mean is not None else ""
     print(f"using the shipped {robot} skill ({directory.resolve()}{reach}); --skills DIR "

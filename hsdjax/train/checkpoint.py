@@ -623,39 +623,37 @@ def check_resume(
     checkpoint already has (it would train nothing and rewrite config.json to say less), or
     whose every checkpoint is unreadable; `ckpt` is closed when it refuses. Returns the
     checkpoint's saved config."""
-    step = ckpt.latest_step()
     try:
-        saved = {} if step is None else ckpt.saved_config()
-    except CheckpointError:
+        return _checked_resume(ckpt, config_json, may_change, iterations)
+    except BaseException:  # whatever refuses the resume, the checkpoint's files are released
         ckpt.close()
         raise
-    problem, run_dir = None, ckpt.directory.parent
+
+
+def _checked_resume(
+    ckpt: Checkpointer, config_json: dict, may_change: tuple[str, ...], iterations: int
+) -> dict:
+    step = ckpt.latest_step()
+    saved = {} if step is None else ckpt.saved_config()
+    run_dir = ckpt.directory.parent
     if step is None:
-        problem = f"--resume: no complete checkpoint under {run_dir}"
-    elif ("method" in saved) != ("method" in config_json):  # the other command's run
-        problem = _other_kind(saved, run_dir)
-    elif diff := config_changes(saved, config_json, may_change):
-        problem = f"--resume with a different configuration (fields {diff})"
-    elif step > iterations:
-        problem = (
+        raise ValueError(f"--resume: no complete checkpoint under {run_dir}")
+    if ("method" in saved) != ("method" in config_json):  # the other command's run
+        raise ValueError(_other_kind(saved, run_dir))
+    if diff := config_changes(saved, config_json, may_change):
+        raise ValueError(f"--resume with a different configuration (fields {diff})")
+    if step > iterations:
+        raise ValueError(
             f"--resume: {run_dir} is already at iteration {step}, past "
             f"--iterations {iterations}: nothing to train (a larger --iterations continues it)"
         )
-    elif step == iterations:
-        ckpt.close()
+    if step == iterations:
         raise RunComplete(
             f"{run_dir} is complete: its checkpoint is at iteration {step} of {iterations}, "
             "so there is nothing to train and its files are left as they are (a larger "
             "--iterations continues it)"
         )
-    if problem is not None:
-        ckpt.close()
-        raise ValueError(problem)
-    try:  # before the run compiles for a restore that cannot succeed
-        ckpt.require_readable()
-    except CheckpointError:
-        ckpt.close()
-        raise
+    ckpt.require_readable()  # before the run compiles for a restore that cannot succeed
     return saved
 
 
