@@ -18,13 +18,12 @@ import shutil
 import time
 from pathlib import Path
 
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from hsdjax import goal_spaces as gs
-from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, load_skill, skill_directory
+from hsdjax.train.checkpoint import POLICY_FILE, load_skill, skill_directory, write_skill
 from hsdjax.train.pretrain import SkillPretrainConfig, make_pretrain
 
 SKILLS = Path(__file__).resolve().parents[1] / "skills"
@@ -61,14 +60,7 @@ def main() -> int:
     print(f"mean success differs by {gap:.3f}: shipping {dtype}")
 
     robot = skill.config["robot"]
-    dest = SKILLS / robot
-    dest.mkdir(parents=True, exist_ok=True)
-    meta = dict(skill.config)
-    meta["network"] = {**meta["network"], "param_dtype": dtype}
-    store = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
-    weights = jax.tree.map(lambda x: np.asarray(jnp.asarray(x, store)), skill.params)
-    (dest / POLICY_FILE).write_bytes(flax.serialization.to_bytes(weights))
-    (dest / SKILL_FILE).write_text(json.dumps(meta, indent=1))
+    dest = write_skill(SKILLS / robot, skill, dtype)
     shutil.copy(run / "config.json", dest / "config.json")
     final = json.loads((run / "final_evaluation.json").read_text())
     final["storage_check"] = {"shipped": dtype, "tolerance": args.tolerance, **results}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,19 +11,12 @@ import pytest
 
 from hsdjax import skills
 from hsdjax.cli import main
-from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, load_skill
+from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, load_skill, write_skill
 
 
 def _ship(skill_dir, root, robot="walker", dtype="float32"):
-    """Lays `skill_dir` out as skills/<robot>/ the way experiments/ship_skill.py does."""
-    dest = root / robot
-    dest.mkdir(parents=True)
-    meta = json.loads((skill_dir / SKILL_FILE).read_text())
-    meta["network"]["param_dtype"] = dtype
-    raw = flax.serialization.msgpack_restore((skill_dir / POLICY_FILE).read_bytes())
-    stored = jax.tree.map(lambda x: np.asarray(jnp.asarray(x, jnp.dtype(dtype))), raw)
-    (dest / POLICY_FILE).write_bytes(flax.serialization.to_bytes(stored))
-    (dest / SKILL_FILE).write_text(json.dumps(meta))
+    """Lays `skill_dir` out as skills/<robot>/ with the writer experiments/ship_skill.py uses."""
+    dest = write_skill(root / robot, load_skill(skill_dir), dtype)
     (dest / "final_evaluation.json").write_text(json.dumps({"success_mean": 0.25}))
     return dest
 

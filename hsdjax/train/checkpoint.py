@@ -717,6 +717,21 @@ def export_skill(directory: str | Path, trainer: Any, actor_params: Any) -> Path
     return out
 
 
+def write_skill(directory: str | Path, skill: Skill, param_dtype: str = "float32") -> Path:
+    """Writes a loaded `skill` to `directory` as `export_skill` does, its weights stored in
+    `param_dtype` (float32, or bfloat16: half the bytes; they load as float32)."""
+    if param_dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"param_dtype={param_dtype!r}; valid: float32, bfloat16")
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {**skill.config, "network": {**skill.config["network"], "param_dtype": param_dtype}}
+    store = jnp.dtype(param_dtype)
+    weights = jax.tree.map(lambda x: np.asarray(jnp.asarray(x, store)), skill.params)
+    _write_atomic(out / POLICY_FILE, flax.serialization.to_bytes(weights))
+    _write_atomic(out / SKILL_FILE, json.dumps(meta, indent=1).encode())
+    return out
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Skill:
     """A pre-trained skill policy: pi(a | concat(S^p, relative goal, goal-space mask))."""
