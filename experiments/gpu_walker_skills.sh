@@ -9,7 +9,9 @@
 #   ab_published  zeta 0.001, learning rates 1e-4 (published; the presets' defaults)
 #   ab_next_goal  as ab_published, bootstrapping goal switches from the next goal's input
 #                 (--bootstrap-goal next, as the published code)
-# ARMS picks the A/B arms (default all four).
+# ARMS picks the A/B arms (default all four; ARMS=none for none).
+# STUDY_MIN > 0 then runs HSD-3 against SAC with the `full` skill for that many minutes per run
+# (experiments/gpu_walker_short_study.sh, tasks STUDY_TASKS, default hurdles stairs) into OUT/study.
 # The A/B runs get AB_MIN minutes each (compilation included, the same for every arm), one after
 # the other on the same card, shortened so that all of them end within DEADLINE_MIN of the job's
 # start (each run costs about AB_OVERHEAD_MIN more: start-up, last evaluation, export). Each
@@ -44,12 +46,16 @@ pretrain() {  # pretrain NAME BUDGET_MIN ARGS...
 
 [ "$full_min" != 0 ] && pretrain full "$full_min"
 arms=${ARMS:-ab_appendix ab_zeta ab_published ab_next_goal}
+[ "$arms" = none ] && arms=""
 runs=$(echo $arms | wc -w)
+[ "$runs" = 0 ] && runs=1
 [ "${AB_CONCURRENT:-0}" = 1 ] && runs=1  # all arms share the card for the same wall clock
 ab=$(python3 -c "
 left = $deadline_min - ($(date +%s) - $start) / 60
 print(round(min($ab_min, left / $runs - $overhead_min), 2))")
-if python3 -c "import sys; sys.exit(not $ab >= 0.5)"; then
+if [ -z "$arms" ]; then
+  :
+elif python3 -c "import sys; sys.exit(not $ab >= 0.5)"; then
   amp=""; [ "${AB_CONCURRENT:-0}" = 1 ] && amp="&"
   for arm in $arms; do
     case $arm in
@@ -64,5 +70,13 @@ if python3 -c "import sys; sys.exit(not $ab >= 0.5)"; then
   wait
 else
   echo "== $(date +%T) no time left for the A/B ($ab min per run)"
+fi
+study_min=${STUDY_MIN:-0}
+if [ "$study_min" != 0 ] && [ -f "$out/full/skill/skill.json" ]; then
+  echo "== $(date +%T) study (${study_min} min per run) with the full skill"
+  SKILLS="$out/full" TASKS=${STUDY_TASKS:-"hurdles stairs"} \
+    TRAIN_ARGS=${TRAIN_ARGS:-"--eval-every 250"} \
+    bash experiments/gpu_walker_short_study.sh "$out/study" "$study_min" > "$out/study.log" 2>&1
+  echo "== $(date +%T) study exit $?"
 fi
 echo "== $(date +%T) all done"
