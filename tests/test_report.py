@@ -375,3 +375,44 @@ def test_runs_of_different_skills_do_not_pool(tmp_path):
     write_run(tmp_path / "b" / "r1", "hsd3", seeds(1), evals, skill_digest="d2")
     with pytest.raises(ValueError, match=r"walker/hurdles/hsd3: .*\['skill_digest'\] differ"):
         report(tmp_path / "b", tmp_path / "out_b", plot=False)
+
+
+def test_goal_space_names_match_the_goal_space_module():
+    from hsdjax import goal_spaces as gs
+    from hsdjax.train.goal_space_choices import subset_names
+
+    for robot, space in (("walker", gs.walker_goal_space), ("humanoid", gs.humanoid_goal_space)):
+        assert subset_names(robot) == gs.subset_names(space())
+    with pytest.raises(ValueError, match="'ant'.*walker"):
+        subset_names("ant")
+
+
+def test_goal_space_choices_pool_seeds_and_directories(tmp_path):
+    a = write_run(tmp_path / "a", "hsd3", seeds(0, 1), [(10, [0, 0]), (20, [0, 0])])
+    b = write_run(tmp_path / "b", "hsd3", seeds(2), [(10, [0])])
+    write_run(tmp_path / "sac", "sac", seeds(0), [(10, [0])])  # no choices: not in the plot
+
+    def add_choices(run_dir, firsts):
+        lines = (run_dir / "evaluations.jsonl").read_text().splitlines()
+        recs = [json.loads(line) for line in lines]
+        for rec, first in zip(recs, firsts, strict=True):
+            rec["first_goal_space"] = first
+        (run_dir / "evaluations.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+
+    # x is index 1, height+x index 5; at 10 samples 6 episodes: x 3, height 1, height+x 2
+    add_choices(a, [[[1, 1], [0, 5]], [[1, 1], [1, 1]]])
+    add_choices(b, [[[1, 5]]])
+    out = report([tmp_path], tmp_path / "out")
+    choices = json.loads(out["choices"].read_text())
+    assert list(choices) == ["walker"] and list(choices["walker"]["hurdles"]) == ["hsd3"]
+    c = choices["walker"]["hurdles"]["hsd3"]
+    assert c["samples"] == [10, 20] and c["spaces"][1] == "x" and c["spaces"][5] == "height+x"
+    assert c["fraction"][0][:6] == pytest.approx([1 / 6, 0.5, 0, 0, 0, 1 / 3], abs=1e-4)
+    assert c["fraction"][1][1] == 1.0 and sum(c["fraction"][1]) == 1.0
+    assert (tmp_path / "out" / "goal_space_choices.png").stat().st_size > 0
+
+
+def test_goal_space_choices_absent_without_skill_methods(tmp_path):
+    write_run(tmp_path / "sac", "sac", seeds(0), [(10, [0])])
+    assert report([tmp_path], tmp_path / "out")["choices"] is None
+    assert not (tmp_path / "out" / "goal_space_choices.json").exists()

@@ -11,7 +11,9 @@ own, "SD (x)"):
 - `table.md`: final mean ± std (n seeds) per method and task, the best per task in bold, and
   per task the SD* sweep (every goal space; the best one is what SD* reports);
 - `curves.png`: mean ± 1 std against samples, one panel per (robot, task);
-- `summary.json`: the same numbers and curves.
+- `summary.json`: the same numbers and curves;
+- `goal_space_choices.json` (and `.png`): for HSD-3 and HSD-Bandit, the fraction of evaluation
+  episodes starting in each goal space against samples (`goal_space_choices.py`).
 Needs numpy, and matplotlib for curves.png only (its Agg canvas: the process-wide backend is
 left alone).
 """
@@ -25,6 +27,8 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
+from hsdjax.train import goal_space_choices
 
 # Table 1's column order (hsdjax.envs.BENCHMARK_TASKS; not imported, which would load JAX and
 # MuJoCo into a report of JSON files).
@@ -394,7 +398,8 @@ def report(
     `at_samples`, or with `equal_samples` the one nearest to the most samples that every method
     (every group) of its task reached, per task: what compares runs that time budgets stopped
     at different samples. Returns {"table", "curves", "summary": paths (curves None without
-    plot), "groups": number of (robot, task, method) groups}."""
+    plot), "choices": goal_space_choices.json or None, "groups": number of (robot, task,
+    method) groups}."""
     if metric not in METRICS:
         raise ValueError(f"metric {metric!r} is not one of {list(METRICS)}")
     if equal_samples and at_samples is not None:
@@ -483,9 +488,11 @@ def report(
     summary.write_text(json.dumps({**results, "sd_star_sweep": sweep}, indent=1))
     if plot:  # last, so a missing matplotlib still leaves the table and summary
         _plot(results, metric, curves)
+    choices = goal_space_choices.write([r["dir"] for r in runs], out_dir, with_plot=plot)
     return {
         "table": table,
         "curves": curves if plot else None,
         "summary": summary,
+        "choices": choices,
         "groups": sum(len(by_m) for tasks in results.values() for by_m in tasks.values()),
     }
