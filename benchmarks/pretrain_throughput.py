@@ -5,7 +5,9 @@
 
 For each robot:preset the compiled chunk of `--iterations` iterations (environment steps and SAC
 updates; warm-up disabled so every iteration updates) is timed after compilation; the projection
-multiplies the measured time per iteration by the preset's iteration count.
+multiplies the measured time per iteration by the preset's iteration count. The same iterations'
+updates alone (`learn` in a scan, no environment steps, replay as the timed chunks left it) give
+`update_only_updates_per_s`, and the loop's share of the time, 1 - updates_per_s / that.
 """
 
 from __future__ import annotations
@@ -16,11 +18,38 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+from jax.sharding import PartitionSpec as P
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
 
-from hsdjax.train.pretrain import make_pretrain, preset  # noqa: E402
+from hsdjax.train.pretrain import DATA_AXIS, make_pretrain, preset  # noqa: E402
+
+
+def _learn_only(trainer, ts, iterations: int):
+    """`iterations` of the trainer's updates without environment steps, on one device's block
+    (as `Pretrainer.local_chunk` unpacks it)."""
+    ts = ts.replace(
+        replay=ts.replay.replace(insert_pos=ts.replay.insert_pos[0], size=ts.replay.size[0]),
+        key=ts.key[0],
+    )
+    ts, stats = jax.lax.scan(lambda s, _: trainer.learn(s), ts, None, length=iterations)
+    ts = ts.replace(
+        replay=ts.replay.replace(insert_pos=ts.replay.insert_pos[None], size=ts.replay.size[None]),
+        key=ts.key[None],
+    )
+    return ts, {k: jax.lax.pmean(jnp.mean(v), DATA_AXIS) for k, v in stats.items()}
+
+
+def learn_only(trainer, iterations: int):
+    """The jitted `_learn_only` over the trainer's mesh (its updates average over devices)."""
+    specs = trainer.partition_specs()
+    run = jax.shard_map(
+        lambda t: _learn_only(trainer, t, iterations),
+        mesh=trainer.mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False,
+    )  # fmt: skip
+    return jax.jit(run, donate_argnums=0)
 
 
 def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
@@ -38,6 +67,13 @@ def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
     jax.block_until_ready(stats)
     run_s = time.perf_counter() - t0
     per_iter = run_s / iterations
+    learn = learn_only(trainer, iterations)
+    state, stats_u = learn(state)
+    jax.block_until_ready(stats_u)
+    t0 = time.perf_counter()
+    state, stats_u = learn(state)
+    jax.block_until_ready(stats_u)
+    update_only = config.updates_per_iter * iterations / (time.perf_counter() - t0)
     mem = jax.devices()[0].memory_stats() or {}
     replay_bytes = sum(x.nbytes for x in jax.tree.leaves(state.replay.data))
     row = {
@@ -54,6 +90,8 @@ def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
         "compile_and_first_chunk_s": round(first, 1),
         "env_steps_per_s": round(config.samples_per_iter / per_iter),
         "updates_per_s": round(config.updates_per_iter / per_iter, 1),
+        "update_only_updates_per_s": round(update_only, 1),
+        "loop_share": round(1 - config.updates_per_iter / per_iter / update_only, 3),
         "preset_iterations": config.iterations,
         "projected_wall_clock_min": round(per_iter * config.iterations / 60, 1),
         "peak_device_bytes": mem.get("peak_bytes_in_use"),
@@ -65,7 +103,8 @@ def bench(robot: str, name: str, iterations: int, overrides: dict) -> dict:
     }
     print(
         f"{robot}:{name} {overrides}  {row['env_steps_per_s']:,} env steps/s  "
-        f"{row['updates_per_s']:,} updates/s  projected {row['projected_wall_clock_min']} min "
+        f"{row['updates_per_s']:,} updates/s (alone {row['update_only_updates_per_s']})  "
+        f"projected {row['projected_wall_clock_min']} min "
         f"for {config.iterations} iterations  peak {row['peak_device_bytes']}",
         flush=True,
     )
