@@ -213,9 +213,10 @@ def cmd_report(args) -> int:
     from hsdjax.train.report import report
 
     result = report(args.runs, args.out, metric=args.metric, at_samples=args.at_samples,
-                    equal_samples=args.equal_samples)  # fmt: skip
+                    equal_samples=args.equal_samples, by_skill=args.by_skill)  # fmt: skip
     print(Path(result["table"]).read_text())
-    print(f"wrote {result['table']}, {result['curves']}, {result['summary']}")
+    extra = f", {result['choices']}" if result["choices"] else ""
+    print(f"wrote {result['table']}, {result['curves']}, {result['summary']}{extra}")
     return 0
 
 
@@ -474,6 +475,12 @@ def _add_report(p: argparse.ArgumentParser) -> dict:
         action="store_true",
         help="report each task at the most samples all its methods reached (runs stopped by "
         "time budgets end at different samples)",
+    )
+    p.add_argument(
+        "--by-skill",
+        action="store_true",
+        help="a row per skill for runs of one method with different skills, named by the "
+        "skill's directory (e.g. a single- against a multi-task skill, appendix F.2)",
     )
     return {}
 

@@ -416,3 +416,20 @@ def test_goal_space_choices_absent_without_skill_methods(tmp_path):
     write_run(tmp_path / "sac", "sac", seeds(0), [(10, [0])])
     assert report([tmp_path], tmp_path / "out")["choices"] is None
     assert not (tmp_path / "out" / "goal_space_choices.json").exists()
+
+
+def test_by_skill_makes_a_row_per_skill_named_by_its_directory(tmp_path):
+    evals = [(1000, [1.0])]
+    write_run(tmp_path / "r0", "sd", seeds(0), evals, skill="/x/single/skill", skill_digest="d1")
+    write_run(tmp_path / "r1", "sd", seeds(1), evals, skill="/x/multi", skill_digest="d2")
+    write_run(tmp_path / "r2", "sd", seeds(2), [(1000, [3.0])], skill="/y/multi/skill",
+              skill_digest="d2")  # fmt: skip
+    with pytest.raises(ValueError, match="--by-skill"):
+        report(tmp_path, tmp_path / "out", plot=False)
+    out = tmp_path / "out_by_skill"
+    assert report(tmp_path, out, plot=False, by_skill=True)["groups"] == 2
+    rows = table_rows(out)
+    assert rows["SD [single]"][0].startswith("1.00 ± 0.00 (1)")
+    assert rows["SD [multi]"][0] == "**2.00 ± 1.00 (2)**"  # the best of the column
+    summary = summary_of(out)["walker"]["hurdles"]
+    assert set(summary) == {"sd@single", "sd@multi"}

@@ -120,6 +120,7 @@ def _read_run(run_dir: Path, metric: str) -> dict | None:
         "method": method,
         "seeds": seeds,
         "spaces": spaces,
+        "skill_label": skill_label(cfg.get("skill")),
         # The skill by content (downstream writes its digest; older runs have none), not by path:
         # a skill moved or copied elsewhere is the same skill.
         "experiment": {
@@ -140,14 +141,26 @@ def _row_key(method: str, robot: str, space: str | None) -> str:
 
 
 def _row_label(key: str) -> str:
+    key, _, skill = key.partition("@")  # "sd@single": SD with the skill named "single"
     method, _, space = key.partition(":")  # "x|pitch": HSD-3's restriction to x and pitch
-    return f"{METHODS[method]} ({space.replace('|', ', ')})" if space else METHODS[method]
+    label = f"{METHODS[method]} ({space.replace('|', ', ')})" if space else METHODS[method]
+    return f"{label} [{skill}]" if skill else label
 
 
 def _row_order(keys: Iterable[str]) -> list[str]:
     """Rows in METHODS' order, a method's default row before its restricted ones."""
     rank = {m: i for i, m in enumerate(METHODS)}
-    return sorted(set(keys), key=lambda k: (rank[k.partition(":")[0]], ":" in k, k))
+    method = lambda k: k.partition("@")[0].partition(":")[0]  # noqa: E731
+    return sorted(set(keys), key=lambda k: (rank[method(k)], ":" in k, k))
+
+
+def skill_label(skill: str | None) -> str | None:
+    """A skill's name in a row label: its directory, or the run directory holding its skill/
+    (".../walker_single/skill" -> "walker_single")."""
+    if not skill:
+        return None
+    path = Path(skill)
+    return path.parent.name if path.name == "skill" and path.parent.name else path.name
 
 
 def _f(x) -> float | None:
@@ -210,6 +223,11 @@ def _check_poolable(key: tuple, segs: list[tuple], experiment: dict[Path, dict])
             raise ValueError(
                 f"{name}: {first_dir} and {d} are different experiments (config fields "
                 f"{fields} differ), so their seeds cannot be pooled; report them separately"
+                + (
+                    " or with by_skill (--by-skill), a row per skill"
+                    if "skill_digest" in fields
+                    else ""
+                )
             )
     seen: dict = {}
     for d, *_, seeds in segs:
@@ -391,15 +409,17 @@ def report(
     at_samples: float | None = None,
     *,
     equal_samples: bool = False,
+    by_skill: bool = False,
     plot: bool = True,
 ) -> dict:
     """Writes table.md, summary.json and (with `plot`) curves.png to out_dir for the runs at or
     below `paths`; "final" is the last evaluation, or the one whose samples are nearest to
     `at_samples`, or with `equal_samples` the one nearest to the most samples that every method
     (every group) of its task reached, per task: what compares runs that time budgets stopped
-    at different samples. Returns {"table", "curves", "summary": paths (curves None without
-    plot), "choices": goal_space_choices.json or None, "groups": number of (robot, task,
-    method) groups}."""
+    at different samples. With `by_skill` a method's runs with different skills are rows of their
+    own, named by `skill_label` (e.g. appendix F.2's single- against multi-task skill).
+    Returns {"table", "curves", "summary": paths (curves None without plot), "choices":
+    goal_space_choices.json or None, "groups": number of (robot, task, method) groups}."""
     if metric not in METRICS:
         raise ValueError(f"metric {metric!r} is not one of {list(METRICS)}")
     if equal_samples and at_samples is not None:
@@ -439,7 +459,8 @@ def report(
         if r["method"] == "sd_star":  # one group per goal space of the sweep
             groups = [("sd_star", g) for g in r["spaces"]]
         else:
-            groups = [(_row_key(r["method"], r["robot"], g), None) for g in r["spaces"]]
+            label = f"@{r['skill_label']}" if by_skill and r["skill_label"] else ""
+            groups = [(_row_key(r["method"], r["robot"], g) + label, None) for g in r["spaces"]]
         for group in dict.fromkeys(groups):
             cols = [i for i, g in enumerate(groups) if g == group]
             segs.setdefault((r["robot"], r["task"], *group), []).append(
