@@ -7,6 +7,15 @@ image of omega^F, this map restricted to F's rows; HSD-3 uses the 31 unions of 5
 
 Here all n features are always carried and a subset is an (n,) 0/1 mask, so every subset has the
 same shapes under jit/vmap. Targets are absolute and in raw feature units.
+
+Vocabulary, here and everywhere else in the package and its docs:
+- goal feature: one of the n numbers of s^g (Walker 7: height, x, pitch, two feet (x, z));
+- primitive: one of the 5 named groups of features ("left_foot" = its x and z);
+- goal space F: a union of primitives, one of the 31 (`GoalSpace.subsets` rows), named by its
+  primitives joined with "+" ("x+pitch", `subset_names`);
+- its index: the row in `subset_primitives` order (singles first, the full space last), what
+  the high level chooses and what code calls `subset` (a number, never a mask);
+- its mask: the (n,) 0/1 row of `GoalSpace.subsets`, what selects F's features from a goal.
 """
 
 from __future__ import annotations
