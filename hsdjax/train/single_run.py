@@ -2,10 +2,11 @@
 fixed evaluation episodes of appendix E, the deterministic evaluation loop, and compiled helpers
 for using one run directly.
 
-A subclass provides `config` (with `eval_episodes`, `chunk_iterations`), `env`,
-`episode_length`, `reset_envs(keys)`, `env_keys(key)`, `init_from_envs(key, env_states)`,
-`chunk(state, length)` and `greedy_policy(state)` (its deterministic policy as a pure step
-function); `hsdjax.train.downstream` vmaps the same functions over many runs.
+A subclass (`offpolicy.OffPolicyTrainer`, which gives the rest) provides `config` (with
+`eval_episodes`, `chunk_iterations`), `env`, `episode_length`, `reset_envs(keys)`,
+`env_keys(key)`, `init_from_envs(key, env_states)`, `chunk(state, length)` and
+`greedy_policy(state)` (its deterministic policy as a pure step function);
+`hsdjax.train.downstream` vmaps the same functions over many runs.
 """
 
 from __future__ import annotations
