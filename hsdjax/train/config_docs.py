@@ -4,6 +4,7 @@ field in the dataclass) and its value in every named preset, per robot where the
 from __future__ import annotations
 
 import ast
+import dataclasses
 import functools
 import inspect
 import textwrap
@@ -14,18 +15,22 @@ ROBOTS = ("walker", "humanoid")
 
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """{field: docstring} of a dataclass, whitespace collapsed; fields without one are absent."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0]
+    """{field: docstring} of a dataclass, whitespace collapsed; fields without one are absent.
+    A field redeclared without a docstring (a subclass's own default) keeps its base's."""
     docs = {}
-    for node, after in zip(tree.body, tree.body[1:], strict=False):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(after, ast.Expr)
-            and isinstance(after.value, ast.Constant)
-            and isinstance(after.value.value, str)
-        ):
-            docs[node.target.id] = " ".join(after.value.value.split())
+    for klass in reversed(cls.__mro__):
+        if klass is object or not dataclasses.is_dataclass(klass):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0]
+        for node, after in zip(tree.body, tree.body[1:], strict=False):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(after.value.value.split())
     return docs
 
 
