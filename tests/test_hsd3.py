@@ -1,6 +1,7 @@
 """Tests for hsdjax.agents.hsd3: the HSD-3 high level's loss math by hand, per-dimension log-prob
 normalization, masking, acting, and a few jitted updates on random batches."""
 
+import functools
 import math
 
 import jax
@@ -12,6 +13,7 @@ from hsdjax import replay
 from hsdjax.agents import hsd3
 from hsdjax.agents.hsd3 import HSD3Batch, HSD3Config
 from hsdjax.goal_spaces import walker_goal_space
+from hsdjax.train.offpolicy import scan_updates
 
 OBS = 5
 B = 8
@@ -404,7 +406,7 @@ def test_updates_are_finite_move_params_and_temperatures(agent, state, update):
     assert bool(jnp.all(s.log_alpha_c < 0.0))
 
 
-def test_scan_update_matches_sequential_updates_and_multi_update(agent, state, update):
+def test_scan_update_matches_sequential_updates_and_scan_updates(agent, state, update):
     batches = [_batch(jax.random.key(20 + i)) for i in range(2)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *batches)
     key = jax.random.key(30)
@@ -419,11 +421,13 @@ def test_scan_update_matches_sequential_updates_and_multi_update(agent, state, u
     )
     assert int(scanned.step) == 2 and all(bool(jnp.isfinite(v)) for v in metrics.values())
 
-    # multi_update: each step draws its own uniform replay batch (the key's first half) and
-    # updates on it (the second half); the state carries over and the metrics are averaged.
+    # offpolicy.scan_updates: each step draws its own uniform replay batch (the key's first half)
+    # and updates on it (the second half); the state carries over and the metrics are averaged.
     data = jax.tree.map(lambda *x: jnp.concatenate(x), *batches)
     buffer = replay.add(replay.init(jax.tree.map(lambda x: x[0], data), 64), data)
-    multi = jax.jit(agent.multi_update, static_argnames=("num_updates", "batch_size"))
+    multi = jax.jit(
+        functools.partial(scan_updates, agent.update), static_argnames=("num_updates", "batch_size")
+    )
     out, metrics = multi(state, buffer, key, num_updates=2, batch_size=B)
     s, steps = state, []
     for k in jax.random.split(key, 2):

@@ -1,5 +1,7 @@
 """Tests for hsdjax.agents.sac: TD targets, Polyak math, config checks, learning a 1-D problem."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +10,7 @@ import pytest
 from hsdjax import nets, replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.agents.sac import SACConfig, make_sac
+from hsdjax.train.offpolicy import scan_updates
 
 SMALL = SACConfig(hidden=32, depth=4)
 
@@ -170,7 +173,9 @@ def test_learns_1d_continuous_control(matmul_dtype):
     sac = make_sac(1, 1, config)
     state = jax.jit(sac.init)(jax.random.key(0))
     buffer = _bandit_replay(4096)
-    multi = jax.jit(sac.multi_update, static_argnames=("num_updates", "batch_size"))
+    multi = jax.jit(
+        functools.partial(scan_updates, sac.update), static_argnames=("num_updates", "batch_size")
+    )
     key = jax.random.key(1)
     for _ in range(4):
         key, k = jax.random.split(key)

@@ -76,7 +76,6 @@ import optax
 from flax import linen as nn
 from flax import struct
 
-from hsdjax import replay
 from hsdjax.agents import sac
 from hsdjax.agents.sac import critic_loss, polyak_update
 from hsdjax.goal_spaces import GoalSpace
@@ -799,30 +798,6 @@ class HSD3:
             return self.update(carry, batch, k)
 
         state, metrics = jax.lax.scan(step, state, (batches, jax.random.split(key, num)))
-        return state, jax.tree.map(jnp.mean, metrics)
-
-    def multi_update(
-        self,
-        state: HSD3State,
-        replay_state: replay.ReplayState,
-        key: Array,
-        num_updates: int,
-        batch_size: int,
-    ) -> tuple[HSD3State, dict[str, Array]]:
-        """``num_updates`` steps in one ``lax.scan``, each on a fresh uniform replay sample of
-        ``HSD3Batch`` (or ``BATCH_KEYS`` dict) transitions; metrics averaged over the steps.
-
-        ``num_updates`` and ``batch_size`` are static (jit with ``static_argnames``).
-        """
-        if isinstance(num_updates, bool) or not isinstance(num_updates, int) or num_updates < 1:
-            raise ValueError(f"num_updates must be a positive int, got {num_updates!r}")
-
-        def step(carry: HSD3State, k: Array) -> tuple[HSD3State, dict[str, Array]]:
-            k_sample, k_update = jax.random.split(k)
-            batch = replay.sample(replay_state, k_sample, batch_size)
-            return self.update(carry, batch, k_update)
-
-        state, metrics = jax.lax.scan(step, state, jax.random.split(key, num_updates))
         return state, jax.tree.map(jnp.mean, metrics)
 
 

@@ -31,7 +31,6 @@ import optax
 from flax import linen as nn
 from flax import struct
 
-from hsdjax import replay
 from hsdjax.nets import (
     TanhGaussianPolicy,
     TwinQ,
@@ -303,30 +302,6 @@ class SAC:
             }
         )
         return new_state, metrics
-
-    def multi_update(
-        self,
-        state: SACState,
-        replay_state: replay.ReplayState,
-        key: Array,
-        num_updates: int,
-        batch_size: int,
-    ) -> tuple[SACState, dict[str, Array]]:
-        """``num_updates`` steps in one ``lax.scan``, each on a fresh uniform replay sample.
-
-        Returns the metrics averaged over the steps. ``num_updates`` and ``batch_size`` are static
-        (jit with ``static_argnames=("num_updates", "batch_size")``).
-        """
-        if isinstance(num_updates, bool) or not isinstance(num_updates, int) or num_updates < 1:
-            raise ValueError(f"num_updates must be a positive int, got {num_updates!r}")
-
-        def step(carry: SACState, k: Array) -> tuple[SACState, dict[str, Array]]:
-            k_sample, k_update = jax.random.split(k)
-            batch = replay.sample(replay_state, k_sample, batch_size)
-            return self.update(carry, batch, k_update)
-
-        state, metrics = jax.lax.scan(step, state, jax.random.split(key, num_updates))
-        return state, jax.tree.map(jnp.mean, metrics)
 
 
 def make_sac(
