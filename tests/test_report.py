@@ -433,3 +433,22 @@ def test_by_skill_makes_a_row_per_skill_named_by_its_directory(tmp_path):
     assert rows["SD [multi]"][0] == "**2.00 ± 1.00 (2)**"  # the best of the column
     summary = summary_of(out)["walker"]["hurdles"]
     assert set(summary) == {"sd@single", "sd@multi"}
+
+
+def test_unique_states_pool_directories_weighted_by_their_runs(tmp_path):
+    a = write_run(tmp_path / "a", "hsd3", seeds(0, 1), [(10, [0, 0])])
+    b = write_run(tmp_path / "b", "hsd3", seeds(2), [(10, [0])])
+    c = write_run(tmp_path / "c", "sac", seeds(0), [(10, [0])])
+    logs = {a: [(10, 4.0), (20, 10.0)], b: [(10, 1.0), (20, 7.0), (30, 9.0)], c: [(20, 3.0)]}
+    for run_dir, points in logs.items():
+        lines = [json.dumps({"samples": s, "train/unique_states": u}) for s, u in points]
+        (run_dir / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    out = report([tmp_path], tmp_path / "out")
+    curves = json.loads(out["unique_states"].read_text())["walker"]["hurdles"]
+    # a holds 2 runs, b 1: on their common samples 10 and 20, (2 * 4 + 1) / 3 and (2 * 10 + 7) / 3
+    assert curves["hsd3"] == {"samples": [10, 20], "mean": [3.0, 9.0]}
+    assert curves["sac"] == {"samples": [20], "mean": [3.0]}
+    assert (tmp_path / "out" / "unique_states.png").stat().st_size > 0
+    assert report([c], tmp_path / "out_c", plot=False)["unique_states"] is not None
+    (c / "metrics.jsonl").write_text(json.dumps({"samples": 5, "train/falls": 1}) + "\n")
+    assert report([c], tmp_path / "out_none", plot=False)["unique_states"] is None

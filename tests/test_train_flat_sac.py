@@ -195,6 +195,24 @@ def test_replay_holds_the_steps_in_order(run):
     assert time_limits >= 1 and np.any(rows["terminal"] > 0)
 
 
+def test_unique_states_count_the_distinct_simhash_codes_of_the_visited_states(multi):
+    """Appendix F.3's count against numpy: every state an action was taken in is a stored
+    transition's obs, so the count is the number of distinct codes among them."""
+    result, out = multi
+    counts = []
+    for r in (0, 1):
+        one = result.run(r)
+        rows, counter = _rows(one), one.state.states_seen
+        a = np.asarray(counter.projection, np.float64)
+        assert a.shape == (one.config.simhash_bits, rows["obs"].shape[1])
+        bits = (rows["obs"].astype(np.float64) @ a.T) > 0
+        codes = (bits * (2 ** np.arange(a.shape[0]))).sum(axis=1)
+        counts.append(int(counter.unique()))
+        assert counts[-1] == len(set(codes.tolist())) > 1
+    last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert last["train/unique_states"] == pytest.approx(np.mean(counts))  # over the seeds
+
+
 def test_forward_bonus_by_hand(run):
     result, _ = run
     rows = _rows(result)

@@ -51,7 +51,7 @@ import numpy as np
 from flax import struct
 
 from hsdjax import envs as envs_lib
-from hsdjax import replay
+from hsdjax import replay, simhash
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import sac as sac_lib
 from hsdjax.train import offpolicy
@@ -117,6 +117,7 @@ class FlatSACTrainState:
     key: Array
     iteration: Array  # int32
     samples: Array  # int32 environment steps taken so far (all environments)
+    states_seen: simhash.StateCounter | None  # unique visited states (appendix F.3)
 
 
 def forward_velocity_index(robot) -> int:

@@ -53,7 +53,7 @@ import numpy as np
 from flax import struct
 
 from hsdjax import envs as envs_lib
-from hsdjax import replay
+from hsdjax import replay, simhash
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
 from hsdjax.train import offpolicy
@@ -233,6 +233,7 @@ class HSD3TrainState:
     key: Array
     iteration: Array  # int32
     samples: Array  # int32 environment steps taken so far (all environments)
+    states_seen: simhash.StateCounter | None  # unique visited states (appendix F.3)
 
 
 def _where(cond: Array, on_true: Any, on_false: Any) -> Any:

@@ -19,9 +19,10 @@ trains the baselines with HSD-3's hyper-parameters).
 
 A method's step is `step(state, key, t, warm) -> (state, key, transitions, where, stats)`: `state`
 its train state (a flax struct dataclass with at least `agent`, `replay`, `key`, `iteration` and
-`samples`), `key` the collection's key chain, `t` the global step index of the environments'
-current step, `warm` whether actions are random; `transitions` a batch for `replay.add` (with its
-`where` mask, or None to store all), `stats` sums over the environments of this step, named as
+`samples`, and optionally `states_seen`, a `simhash.StateCounter` of the visited states), `key`
+the collection's key chain, `t` the global step index of the environments' current step, `warm`
+whether actions are random; `transitions` a batch for `replay.add` (with its `where` mask, or
+None to store all), `stats` sums over the environments of this step, named as
 the chunk reports them (`train/NAME`): the chunk's total, divided by the chunk's samples where
 NAME ends in `_per_step` and by its finished episodes (the stat `episodes`) where it ends in
 `_mean` (`episode_stats` gives those every method logs).
@@ -37,7 +38,8 @@ import jax
 import jax.numpy as jnp
 
 from hsdjax import envs as envs_lib
-from hsdjax import replay
+from hsdjax import replay, simhash
+from hsdjax.agents import hierarchy as hier
 from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
@@ -106,6 +108,9 @@ class OffPolicyConfig:
     """Deterministic evaluation episodes on the fixed seeds (appendix E: 50)."""
     seed: int = 0
     """Seed of the first run (run r: seed + r; < 2**32)."""
+    simhash_bits: int = simhash.DEFAULT_BITS
+    """SimHash code bits for counting unique visited states (appendix F.3; 2**bits bytes per
+    run; 0: no count)."""
 
     @property
     def samples_per_iter(self) -> int:
@@ -138,6 +143,8 @@ class OffPolicyConfig:
         check_ints(self, positive, 1)
         check_ints(self, ("warmup_samples", "eval_every", "refresh_period"), 0)
         check_seed(self.seed)
+        if self.simhash_bits != 0:
+            simhash.check_bits(self.simhash_bits)
         check_eval_grid(self)
         if self.transitions_per_step > self.buffer_size:
             raise ValueError(
@@ -176,7 +183,7 @@ _SCHEDULES = {
 _SMOKE = dict(
     num_envs=2, steps_per_iter=4, updates_per_iter=2, batch_size=16, iterations=6,
     buffer_size=512, hidden=16, chunk_iterations=3, eval_every=3, eval_episodes=2,
-    refresh_period=0, env_overrides=(("episode_length", 20),),
+    refresh_period=0, env_overrides=(("episode_length", 20),), simhash_bits=10,
 )  # fmt: skip
 
 
@@ -229,6 +236,10 @@ def iteration(
 
     def collect(carry, t):
         ts, key = carry
+        if getattr(ts, "states_seen", None) is not None:  # the states the step acts in
+            # appendix F.3 hashes the full observation, obstacles and ball included
+            seen = ts.states_seen.add(hier.high_level_observation(ts.envs.obs))
+            ts = ts.replace(states_seen=seen)
         ts, key, transitions, where, stats = step(ts, key, t, warm)
         return (ts.replace(replay=replay.add(ts.replay, transitions, where)), key), stats
 
@@ -274,6 +285,8 @@ def chunk(
         elif name.endswith("_mean"):
             total = total / episodes
         out[f"train/{name}"] = total
+    if getattr(ts, "states_seen", None) is not None:
+        out["train/unique_states"] = ts.states_seen.unique().astype(jnp.float32)
     active = stats["learn/active"]
     n_active = out["learn/iterations"] = jnp.sum(active)
     for k, v in stats.items():
@@ -364,7 +377,7 @@ class OffPolicyTrainer(SingleRunTrainer):
     ) -> dict[str, Any]:
         """The fields every method's initial state has: the agent's state, an empty replay of
         `example` transitions (and `DIAGNOSTICS`), the environments, zero returns and counters,
-        and `key`."""
+        the unique-state counter (None without one) and `key`."""
         cfg = self.config
         storage = jnp.float32 if cfg.storage_dtype == "float32" else jnp.bfloat16
         example = {**example, **DIAGNOSTICS}
@@ -376,7 +389,10 @@ class OffPolicyTrainer(SingleRunTrainer):
             key=key,
             iteration=jnp.zeros((), jnp.int32),
             samples=jnp.zeros((), jnp.int32),
-        )
+            states_seen=None if not cfg.simhash_bits else simhash.make(
+                cfg.robot, cfg.task, self.obs_size, cfg.simhash_bits
+            ),
+        )  # fmt: skip
 
     def refresh(self, states: envs_lib.State, key: Array, t: Array) -> envs_lib.State:
         """The cached-reset refresh after step `t` (every `refresh_period` steps, if any)."""

@@ -13,7 +13,9 @@ own, "SD (x)"):
 - `curves.png`: mean ± 1 std against samples, one panel per (robot, task);
 - `summary.json`: the same numbers and curves;
 - `goal_space_choices.json` (and `.png`): for HSD-3 and HSD-Bandit, the fraction of evaluation
-  episodes starting in each goal space against samples (`goal_space_choices.py`).
+  episodes starting in each goal space against samples (`goal_space_choices.py`);
+- `unique_states.json` (and `.png`): unique visited states (SimHash) against samples per
+  method, appendix F.3's Figure 8 (`exploration.py`).
 Needs numpy, and matplotlib for curves.png only (its Agg canvas: the process-wide backend is
 left alone).
 """
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hsdjax.train import goal_space_choices
+from hsdjax.train import exploration, goal_space_choices
 
 # Table 1's column order (hsdjax.envs.BENCHMARK_TASKS; not imported, which would load JAX and
 # MuJoCo into a report of JSON files).
@@ -152,6 +154,14 @@ def _row_order(keys: Iterable[str]) -> list[str]:
     rank = {m: i for i, m in enumerate(METHODS)}
     method = lambda k: k.partition("@")[0].partition(":")[0]  # noqa: E731
     return sorted(set(keys), key=lambda k: (rank[method(k)], ":" in k, k))
+
+
+def _dir_row(run: dict, by_skill: bool) -> str:
+    """The table row of a directory's runs as one (SD*'s sweep of goal spaces: "sd_star")."""
+    if run["method"] == "sd_star":
+        return "sd_star"
+    label = f"@{run['skill_label']}" if by_skill and run["skill_label"] else ""
+    return _row_key(run["method"], run["robot"], run["spaces"][0]) + label
 
 
 def skill_label(skill: str | None) -> str | None:
@@ -419,7 +429,8 @@ def report(
     at different samples. With `by_skill` a method's runs with different skills are rows of their
     own, named by `skill_label` (e.g. appendix F.2's single- against multi-task skill).
     Returns {"table", "curves", "summary": paths (curves None without plot), "choices":
-    goal_space_choices.json or None, "groups": number of (robot, task, method) groups}."""
+    goal_space_choices.json, "unique_states": unique_states.json (each None without such runs),
+    "groups": number of (robot, task, method) groups}."""
     if metric not in METRICS:
         raise ValueError(f"metric {metric!r} is not one of {list(METRICS)}")
     if equal_samples and at_samples is not None:
@@ -510,10 +521,13 @@ def report(
     if plot:  # last, so a missing matplotlib still leaves the table and summary
         _plot(results, metric, curves)
     choices = goal_space_choices.write([r["dir"] for r in runs], out_dir, with_plot=plot)
+    row_of = {r["dir"]: _dir_row(r, by_skill) for r in runs}
+    unique = exploration.write(list(row_of), out_dir, row_of, _row_label, with_plot=plot)
     return {
         "table": table,
         "curves": curves if plot else None,
         "summary": summary,
         "choices": choices,
+        "unique_states": unique,
         "groups": sum(len(by_m) for tasks in results.values() for by_m in tasks.values()),
     }
