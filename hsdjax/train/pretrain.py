@@ -3,8 +3,8 @@
 One iteration collects `steps_per_iter` vectorized steps of `num_envs` pre-training environments
 (random actions during warm-up, then the skill policy's samples), adds them to the on-device
 replay buffer and runs `updates_per_iter` SAC updates, all inside `lax.scan`. `make_pretrain`
-returns the pure pieces (PureJaxRL style); `pretrain` is the Python driver around compiled chunks
-that logs, evaluates and checkpoints.
+returns the pure pieces (PureJaxRL style); `pretrain` runs them in the host loop of
+`hsdjax.train.driver`, which logs, evaluates and checkpoints between compiled chunks.
 
 Progress is measured as in appendix F.4: a controllability estimate (a Q-function trained on the
 0/1 "goal reached" reward, queried with replay states and random goals, per goal space) and a
@@ -16,9 +16,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import json
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +34,7 @@ from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
 from hsdjax.nets import SkipQ
 from hsdjax.train import driver
+from hsdjax.train.checkpoint import export_skill
 from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
@@ -672,7 +671,7 @@ def make_pretrain(config: SkillPretrainConfig, devices=None) -> Pretrainer:
 
 
 # ------------------------------------------------------------------------------------------------
-# The driver
+# The run
 
 
 # The driver's own fields: they do not enter the compiled programs, so runs that differ only in
@@ -696,138 +695,65 @@ class PretrainResult:
 RESUME_MAY_CHANGE = ("iterations", "time_budget_min", "checkpoint_every")
 
 
-def pretrain(
-    config: SkillPretrainConfig,
-    out_dir: str | Path | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    trainer: Pretrainer | None = None,
-) -> PretrainResult:
+def pretrain(config: SkillPretrainConfig, out_dir: str | Path | None = None,
+             resume: bool = False, progress: bool = True,
+             trainer: Pretrainer | None = None) -> PretrainResult:  # fmt: skip
     """Runs pre-training; with `out_dir`, writes metrics, checkpoints and the exported skill.
 
     `trainer`: the `result.trainer` of an earlier call whose configuration differs at most in
     `DRIVER_FIELDS` (e.g. resuming in the same process), to reuse its compiled programs instead
     of tracing them again.
     """
-    t_start = time.perf_counter()  # the run's wall clock includes building and compiling it
-    from hsdjax.train import logging as run_logging
-    from hsdjax.train.checkpoint import (
-        Checkpointer,
-        check_resume,
-        check_run_dir,
-        config_changes,
-        export_skill,
-    )
-
-    if trainer is not None and (
-        diff := config_changes(trainer.config.to_json(), config.to_json(), DRIVER_FIELDS)
-    ):
-        raise ValueError(f"trainer was built for another configuration (fields {diff}); "
-                         f"only {', '.join(DRIVER_FIELDS)} may differ")  # fmt: skip
+    if trainer is not None:
+        driver.check_reuse("trainer", trainer.config.to_json(), config.to_json(), DRIVER_FIELDS)
     config.validate()
+    done = driver.drive(lambda: _job(config, trainer or make_pretrain(config)),
+                        driver.Plan.of(config), config.to_json(), out_dir, resume=resume,
+                        progress=progress, may_change=RESUME_MAY_CHANGE)  # fmt: skip
+    evaluation = dict(done.evaluation)  # the last one's `COLUMNS`
+    ctrl = evaluation.pop("controllability")
     out = Path(out_dir) if out_dir is not None else None
-    check_run_dir(out, resume)  # before anything compiles
-    # A new run's directory is made once the programs are built: a build that fails or is
-    # interrupted leaves nothing behind that would block the same command run again.
-    ckpt = Checkpointer(out / "checkpoints") if resume else None
-    if resume:  # only the run's length and how often it checkpoints may change
-        check_resume(ckpt, config.to_json(), RESUME_MAY_CHANGE, config.iterations)
-    trainer = trainer or make_pretrain(config)
-    if ckpt is None and out is not None:
-        ckpt = Checkpointer(out / "checkpoints")
-    # One compiled program: run op by op, the batched MJX reset dispatches (and compiles) every
-    # operation separately, which takes longer than the whole program.
-    state = trainer.init_jit(jax.random.PRNGKey(config.seed))
-    if resume:
-        state = ckpt.restore(state)
-    # Committed to the devices like the chunk's outputs: with the uncommitted arrays of `init`,
-    # the second chunk call would see other argument signatures and compile the chunk again.
-    state = jax.device_put(state, trainer.shardings(state))
-    resumed_at = int(state.iteration) if resume else None
-    logger = run_logging.RunLogger(out, config.to_json(), progress, resumed_at) if out else None
+    return PretrainResult(config, done.state, evaluation, ctrl, out, done.wall_clock_s,
+                          done.programs)  # fmt: skip
 
-    chunk, evaluate = trainer.chunk_jit, trainer.evaluate_jit
-    controllability = trainer.controllability_jit
+
+# Per goal space, what an evaluation measures, and its name in the records ("eval_success/x").
+COLUMNS = {"success": "eval_success", "final_distance": "eval_distance",
+           "action_sq": "eval_action_sq", "controllability": "controllability"}  # fmt: skip
+
+
+def _job(config: SkillPretrainConfig, trainer: Pretrainer) -> driver.Job:
+    """Pre-training in the driver's loop: its programs, its evaluation (success and
+    controllability per goal space) and the skill it exports."""
     names = gs.subset_names(trainer.env.goal_space)
 
-    last_eval, last_ctrl = None, None
-    it = start_iter = int(state.iteration)
-    calls = driver.chunks(chunk, state, iteration_of=lambda s: int(s.iteration),
-                          iterations=config.iterations, chunk_iterations=config.chunk_iterations,
-                          time_budget_min=config.time_budget_min)  # fmt: skip
-    try:
-        for state, done in calls:
-            it, length, dt = done.iteration, done.length, done.seconds
-            record = {k: float(v) for k, v in done.stats.items()}
-            record.update(
-                iteration=it,
-                samples=int(state.samples),
-                chunk_s=dt,
-                env_steps_per_s=length * config.samples_per_iter / dt,
-                updates_per_s=length * config.updates_per_iter / dt,
-            )
-            if done.due(config.eval_every):
-                last_eval = jax.device_get(evaluate(state.sac.actor_params))
-                key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
-                last_ctrl = np.asarray(controllability(state, key))
-                record.update(eval_summary(last_eval, last_ctrl, names))
-            line = (f"iter {it}/{config.iterations} samples {record['samples']} "
-                    f"{record['env_steps_per_s']:.0f} env steps/s")  # fmt: skip
-            driver.log(logger, record, start=start_iter, total=config.iterations,
-                       progress=progress, line=line)  # fmt: skip
-            driver.save_if_due(ckpt, done, config.checkpoint_every, state,
-                               (state.sac, state.reach), config.to_json())  # fmt: skip
-    except BaseException:  # close the run's files before the error propagates
-        if ckpt is not None:
-            ckpt.close()
-        if logger is not None:
-            logger.close()
-        raise
-    wall = time.perf_counter() - t_start
-    if out is not None:
-        ckpt.wait()
-        ckpt.close()
-        try:
-            driver.require_finite(state.sac.actor_params, "skill parameters: not exported")
-            export_skill(out / "skill", trainer, state.sac.actor_params)
-            if last_eval is not None:
-                (out / "final_evaluation.json").write_text(json.dumps({
-                    "goal_spaces": list(names),
-                    "success": np.asarray(last_eval["success"]).tolist(),
-                    "final_distance": np.asarray(last_eval["final_distance"]).tolist(),
-                    "controllability": np.asarray(last_ctrl).tolist(),
-                    "action_sq": np.asarray(last_eval["action_sq"]).tolist(),
-                    "success_mean": float(np.mean(last_eval["success"])),
-                    "per_goal_space": evaluation_table(last_eval, last_ctrl, names),
-                    "iteration": it, "samples": int(state.samples), "wall_clock_s": wall,
-                    "stopped_by_time_budget": it < config.iterations,
-                    "machine": run_logging.machine_facts(),
-                }, indent=1))  # fmt: skip
-        finally:
-            logger.close()
-    return PretrainResult(config, state, last_eval, last_ctrl, out, wall, trainer)
+    def evaluate(state: TrainState, record: dict):  # the evaluation: `COLUMNS`, per goal space
+        evaluation = jax.device_get(trainer.evaluate_jit(state.sac.actor_params))
+        key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), record["iteration"])
+        evaluation["controllability"] = trainer.controllability_jit(state, key)
+        cols = {k: np.asarray(evaluation[k]) for k in COLUMNS}
+        fields = {f"eval/{k}_mean": float(v.mean()) for k, v in cols.items()}
+        fields.update({f"{COLUMNS[k]}/{name}": float(v[i])
+                       for i, name in enumerate(names) for k, v in cols.items()})  # fmt: skip
+        return cols, fields
 
+    def final(cols: dict, record: dict) -> dict:
+        rows = {name: {k: float(v[i]) for k, v in cols.items()} for i, name in enumerate(names)}
+        return {"goal_spaces": list(names), **{k: v.tolist() for k, v in cols.items()},
+                "success_mean": float(cols["success"].mean()), "per_goal_space": rows,
+                "iteration": record["iteration"], "samples": record["samples"]}  # fmt: skip
 
-def eval_summary(evaluation: dict, ctrl: np.ndarray, names) -> dict[str, float]:
-    success = np.asarray(evaluation["success"])
-    dist = np.asarray(evaluation["final_distance"])
-    action_sq = np.asarray(evaluation["action_sq"])
-    out = {
-        "eval/success_mean": float(success.mean()),
-        "eval/final_distance_mean": float(dist.mean()),
-        "eval/controllability_mean": float(np.mean(ctrl)),
-        "eval/action_sq_mean": float(action_sq.mean()),
-    }
-    for i, name in enumerate(names):
-        out[f"eval_success/{name}"] = float(success[i])
-        out[f"eval_distance/{name}"] = float(dist[i])
-        out[f"eval_action_sq/{name}"] = float(action_sq[i])
-        out[f"controllability/{name}"] = float(ctrl[i])
-    return out
+    def export(state: TrainState, out: Path) -> None:
+        driver.require_finite(state.sac.actor_params, "skill parameters: not exported")
+        export_skill(out / "skill", trainer, state.sac.actor_params)
 
-
-def evaluation_table(evaluation: dict, ctrl: np.ndarray, names) -> dict[str, dict[str, float]]:
-    """final_evaluation.json's table: one row per goal space, keyed by its name."""
-    columns = {k: np.asarray(evaluation[k]) for k in ("success", "final_distance", "action_sq")}
-    columns["controllability"] = np.asarray(ctrl)
-    return {name: {k: float(v[i]) for k, v in columns.items()} for i, name in enumerate(names)}
+    return driver.Job(
+        # One compiled program: run op by op, the batched MJX reset dispatches (and compiles)
+        # every operation separately, which takes longer than the whole program.
+        init=lambda: trainer.init_jit(jax.random.PRNGKey(config.seed)),
+        # Committed to the devices like the chunk's outputs: with the uncommitted arrays of
+        # `init`, the second chunk call would see other argument signatures and compile again.
+        commit=lambda state: jax.device_put(state, trainer.shardings(state)),
+        chunk=trainer.chunk_jit, evaluate=evaluate, final=final,
+        params=lambda state: (state.sac, state.reach), export=export, programs=trainer,
+    )  # fmt: skip
