@@ -34,8 +34,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -47,16 +45,7 @@ from hsdjax import goal_spaces as gs
 from hsdjax.robots import get_robot
 from hsdjax.train import driver, flat_sac
 from hsdjax.train import hsd3 as hsd3_train
-from hsdjax.train.checkpoint import (
-    Checkpointer,
-    Skill,
-    check_resume,
-    check_run_dir,
-    config_changes,
-    load_skill,
-    skill_digest,
-    skill_directory,
-)
+from hsdjax.train.checkpoint import Skill, load_skill, skill_digest, skill_directory
 from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import (
     check_choice,
@@ -335,14 +324,6 @@ class MultiRun(CompiledCalls):
         reset = jax.jit(lambda keys: self.reset_all(keys)[1])
         return self._call("reset_eval", reset, (self.keys(),))
 
-    def finite_runs(self, state: Any) -> jax.Array:
-        """(R,) bool: whether every floating leaf of a run's agent is finite."""
-        leaves = driver.floating_leaves(state.agent)
-        return jnp.stack([jnp.isfinite(x).reshape(x.shape[0], -1).all(1) for x in leaves]).all(0)
-
-    def finite_runs_call(self, state: Any) -> np.ndarray:
-        return np.asarray(jax.device_get(self._call("finite", jax.jit(self.finite_runs), (state,))))
-
     def eval_call(self, state: Any, key: jax.Array) -> dict[str, np.ndarray]:
         """Evaluation of every run on the fixed episodes, as host arrays (R, episodes)."""
         args = (state, self._eval_states, key)
@@ -423,131 +404,63 @@ def _run_name(index: int, run: dict) -> str:
     return f"run {index} (seed {run['seed']}{space})"
 
 
-def train(
-    config: DownstreamConfig,
-    out_dir: str | Path | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    compiler_options: dict | None = None,
-    skill: Skill | None = None,
-    multirun: MultiRun | None = None,
-) -> DownstreamResult:
+def train(config: DownstreamConfig, out_dir: str | Path | None = None, resume: bool = False,
+          progress: bool = True, compiler_options: dict | None = None, skill: Skill | None = None,
+          multirun: MultiRun | None = None) -> DownstreamResult:  # fmt: skip
     """Trains the R runs of `config` (see the module doc for the outputs in `out_dir`).
 
     `multirun`: the `result.multirun` of an earlier call with the same config, to reuse its
     compiled programs (e.g. resuming in the same process) instead of tracing them again.
     """
-    from hsdjax.train import logging as run_logging
-
-    t_start = time.perf_counter()  # wall_clock_s: compilation included, as the user waits
-    # The driver's own fields do not enter the compiled programs.
-    driver_fields = ("checkpoint_every", "time_budget_min")
-    if multirun is not None and (
-        diff := config_changes(multirun.config.to_json(), config.to_json(), driver_fields)
-    ):
-        raise ValueError(f"multirun was built for another configuration (fields {diff}); "
-                         f"only {', '.join(driver_fields)} may differ")  # fmt: skip
-    run_cfg = config.run
-    out = Path(out_dir) if out_dir is not None else None
-    check_run_dir(out, resume)  # before anything is built
-    # A new run's directory is made once the programs are built (a bad skill leaves none behind).
-    ckpt = Checkpointer(out / "checkpoints") if resume else None
-    config_json = config.to_json()
+    if multirun is not None:  # the driver's own fields do not enter the compiled programs
+        driver.check_reuse("multirun", multirun.config.to_json(), config.to_json(),
+                           ("checkpoint_every", "time_budget_min"))  # fmt: skip
     # Which skill, for `report` (a path alone may move).
     digest = skill_digest(config.skill) if config.skill is not None else None
-    if resume:  # checked before anything compiles
-        saved = check_resume(ckpt, config_json, RESUME_MAY_CHANGE, run_cfg.iterations)
+    config_json = config.to_json() | ({"skill_digest": digest} if digest is not None else {})
+
+    def same_skill(saved: dict) -> None:
         # The skill may move, not change: the run goes on with the checkpoint's skill parameters,
         # so another skill's digest in config.json would misname what it was trained with.
-        saved_digest = saved.get("skill_digest")
-        if None not in (digest, saved_digest) and digest != saved_digest:
-            ckpt.close()
-            raise ValueError(
-                f"--resume with another skill: {config.skill} (digest {digest}) is not the "
-                f"skill the checkpoint was trained with (digest {saved_digest})"
-            )
-    mr = multirun or make_multirun(config, skill, compiler_options)
-    if digest is not None:
-        config_json["skill_digest"] = digest
-    if ckpt is None and out is not None:
-        ckpt = Checkpointer(out / "checkpoints")
-    state = mr.init_call()
-    if resume:
-        state = ckpt.restore(state)
-    iteration_of = lambda s: int(np.asarray(s.iteration).reshape(-1)[0])  # noqa: E731
-    it = start_iter = iteration_of(state)
-    logger = None
-    if out is not None:
-        resumed_at = start_iter if resume else None
-        logger = run_logging.RunLogger(out, config_json, progress, resumed_at)
-        if resume:
-            run_logging.drop_records_after(out / "evaluations.jsonl", start_iter)
+        if None not in (digest, theirs := saved.get("skill_digest")) and digest != theirs:
+            raise ValueError(f"--resume with another skill: {config.skill} (digest {digest}) "
+                             f"is not the skill the checkpoint was trained with (digest "
+                             f"{theirs})")  # fmt: skip
 
+    out = Path(out_dir) if out_dir is not None else None
     evaluations: list[dict] = []
-    last_eval = None
-    try:
-        calls = driver.chunks(
-            mr.chunk_call, state, iteration_of=iteration_of, iterations=run_cfg.iterations,
-            chunk_iterations=run_cfg.chunk_iterations, time_budget_min=config.time_budget_min,
-        )  # fmt: skip
-        for state, done in calls:
-            it, length, dt = done.iteration, done.length, done.seconds
-            samples = int(np.asarray(state.samples).reshape(-1)[0])
-            record = {k: float(np.mean(v)) for k, v in done.stats.items()}
-            record.update(
-                iteration=it, samples=samples, runs=mr.num_runs, chunk_s=dt,
-                env_steps_per_s=mr.num_runs * length * run_cfg.samples_per_iter / dt,
-                updates_per_s=mr.num_runs * length * run_cfg.updates_per_iter / dt,
-            )  # fmt: skip
-            bad = [k for k, v in record.items() if isinstance(v, float) and not math.isfinite(v)]
-            if bad:
-                record["nonfinite_metrics"] = ",".join(bad)
-            # Every chunk, not only before a checkpoint (the default is one at the end): a run
-            # that diverged would otherwise train on for the rest of the schedule, its NaN
-            # actions scored as falls in every evaluation, and then the whole job end unsaved.
-            if not (finite := mr.finite_runs_call(state)).all():
-                diverged = [i for i, ok in enumerate(finite) if not ok]
-                names = [_run_name(i, config.runs()[i]) for i in diverged]
-                record["nonfinite_runs"] = ",".join(map(str, diverged))  # as nonfinite_metrics
-                driver.log(logger, record, start=start_iter, total=run_cfg.iterations,
-                           progress=progress, line=f"iter {it}: diverged {names}")  # fmt: skip
-                last = ckpt.latest_step() if ckpt is not None else None
-                raise FloatingPointError(
-                    f"non-finite parameters at iteration {it} in {', '.join(names)} of "
-                    f"{mr.num_runs} runs: stopped before evaluating or checkpointing them (the "
-                    f"last good checkpoint is step {last}; `--checkpoint-every` keeps the "
-                    "progress of long runs). Train the other runs alone, or lower the "
-                    "learning rates."
-                )
-            if done.due(run_cfg.eval_every):
-                key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), it)
-                last_eval = mr.eval_call(state, key)
-                line = evaluation_line(last_eval, it, samples)
-                evaluations.append(line)
-                record["eval/return_mean"] = float(np.mean(line["return_mean"]))
-                record["eval/return_std_over_runs"] = float(np.std(line["return_mean"]))
-                record["eval/score_mean"] = float(np.mean(line["score_mean"]))
-                if out is not None:
-                    with open(out / "evaluations.jsonl", "a") as f:
-                        f.write(json.dumps(line) + "\n")
-            line = (f"iter {it}/{run_cfg.iterations} samples {samples} x {mr.num_runs} runs "
-                    f"{record['env_steps_per_s']:.0f} env steps/s")  # fmt: skip
-            driver.log(logger, record, start=start_iter, total=run_cfg.iterations,
-                       progress=progress, line=line)  # fmt: skip
-            driver.save_if_due(ckpt, done, config.checkpoint_every, state, state.agent,
-                               config_json)  # fmt: skip
-    finally:
-        if ckpt is not None:
-            ckpt.close()
-        if logger is not None:
-            logger.close()
-    wall = time.perf_counter() - t_start
-    if out is not None and last_eval is not None:
-        final = {**config_json, **evaluations[-1], "eval_seed": EVAL_SEED, "wall_clock_s": wall,
-                 "stopped_by_time_budget": it < run_cfg.iterations,
-                 "machine": run_logging.machine_facts()}  # fmt: skip
-        (out / "final_evaluation.json").write_text(json.dumps(final, indent=1))
-    return DownstreamResult(config, state, last_eval, evaluations, out, wall, mr)
+    build = lambda: _job(multirun or make_multirun(config, skill, compiler_options),  # noqa: E731
+                         config_json, out, evaluations)  # fmt: skip
+    runs = tuple(_run_name(i, run) for i, run in enumerate(config.runs()))
+    plan = driver.Plan.of(config.run, checkpoint_every=config.checkpoint_every,
+                          time_budget_min=config.time_budget_min, runs=runs)  # fmt: skip
+    done = driver.drive(build, plan, config_json, out, resume=resume, progress=progress,
+                        may_change=RESUME_MAY_CHANGE, check_saved=same_skill)  # fmt: skip
+    return DownstreamResult(config, done.state, done.evaluation, evaluations, out,
+                            done.wall_clock_s, done.programs)  # fmt: skip
+
+
+def _job(mr: MultiRun, config_json: dict, out: Path | None, evaluations: list) -> driver.Job:
+    """Task training in the driver's loop: the R runs' programs and their evaluation, each
+    appended to `evaluations` (and evaluations.jsonl)."""
+
+    def evaluate(state: Any, record: dict):
+        key = jax.random.fold_in(jax.random.PRNGKey(EVAL_SEED), record["iteration"])
+        evaluation = mr.eval_call(state, key)
+        line = evaluation_line(evaluation, record["iteration"], record["samples"])
+        evaluations.append(line)
+        if out is not None:
+            with open(out / "evaluations.jsonl", "a") as f:
+                f.write(json.dumps(line) + "\n")
+        return evaluation, {"eval/return_mean": float(np.mean(line["return_mean"])),
+                            "eval/return_std_over_runs": float(np.std(line["return_mean"])),
+                            "eval/score_mean": float(np.mean(line["score_mean"]))}  # fmt: skip
+
+    return driver.Job(
+        init=mr.init_call, chunk=mr.chunk_call, evaluate=evaluate,
+        final=lambda _, __: {**config_json, **evaluations[-1], "eval_seed": EVAL_SEED},
+        params=lambda state: state.agent, logs=("evaluations.jsonl",), programs=mr,
+    )  # fmt: skip
 
 
 __all__ = [

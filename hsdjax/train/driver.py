@@ -82,28 +82,6 @@ def chunks(
             return
 
 
-def log(logger, record: dict, *, start: int, total: int, progress: bool, line: str) -> None:
-    """One chunk's record to the run's logger (JSONL, TensorBoard, progress line), or without
-    one (no output folder), `line` printed if `progress`."""
-    if logger is not None:
-        logger.log(record, done_iters=record["iteration"] - start, total_iters=total - start)
-    elif progress:
-        print(line, flush=True)
-
-
-def save_if_due(ckpt, done: ChunkDone, every: int, state: Any, params: Any, config: dict) -> None:
-    """Checkpoints `state` if a period of `every` iterations ends in this chunk (or it is the
-    last), after checking that `params` are finite: a NaN never replaces a good checkpoint."""
-    if ckpt is None or not done.due(every):
-        return
-    if not all_finite(params):  # the checkpoint folder is listed for this message only
-        raise FloatingPointError(
-            f"non-finite parameters at iteration {done.iteration}: not checkpointed "
-            f"(the last good checkpoint is step {ckpt.latest_step()})"
-        )
-    ckpt.save(done.iteration, state, config)
-
-
 def floating_leaves(tree: Any) -> list:
     """The leaves of `tree` that can hold a NaN (integer counters and PRNG keys cannot)."""
     return [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
@@ -296,5 +274,5 @@ def _finite_runs(params: Any) -> jax.Array:
 
 __all__ = [
     "ChunkDone", "Finished", "Job", "Plan", "all_finite", "check_reuse", "chunks", "drive",
-    "floating_leaves", "log", "require_finite", "save_if_due",
+    "floating_leaves", "require_finite",
 ]  # fmt: skip
