@@ -102,7 +102,6 @@ def _env_overrides(args) -> dict:
 
 
 def cmd_pretrain(args, field_names: list[str]) -> int:
-    from hsdjax.train.checkpoint import RunComplete
     from hsdjax.train.pretrain import preset, pretrain
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
@@ -114,29 +113,34 @@ def cmd_pretrain(args, field_names: list[str]) -> int:
     print(f"pre-training {config.robot} ({config.preset}): {config.total_samples:,} samples, "
           f"{config.iterations * config.updates_per_iter:,} updates of batch {config.batch_size}, "
           f"{config.num_envs} environments", flush=True)  # fmt: skip
-    label = f"[{config.robot}/{config.preset}] "
-    try:
-        result, took = _timed(args, label, lambda: pretrain(config, args.out, args.resume))
-    except RunComplete as e:
-        print(f"hsdjax pretrain: {e}")
-        return 0
-    if result.evaluation is not None:
-        success = result.evaluation["success"]
-        print(f"done in {took}: mean success {float(success.mean()):.2f} over 31 goal spaces; "
-              f"outputs in {args.out}")  # fmt: skip
-    return 0
+
+    def said(result) -> str | None:
+        if result.evaluation is not None:
+            return f"mean success {result.evaluation['success'].mean():.2f} over 31 goal spaces"
+
+    run = lambda: pretrain(config, args.out, args.resume)  # noqa: E731
+    return _run(args, f"[{config.robot}/{config.preset}] ", run, said)
 
 
-def _timed(args, label: str, run) -> tuple:
-    """`run()` with a compilation notice (`hsdjax.train.logging`), and how long the command
-    took: "161 s (48 s of it compiling)", from its start, as the user waited."""
+def _run(args, label: str, run, said) -> int:
+    """`run()` with a compilation notice (`hsdjax.train.logging`), then "done in 161 s (48 s of
+    it compiling): `said(result)`" (counted from the command's start, as the user waited; no
+    line where `said` returns None). A resumed run that is already complete says so and succeeds."""
+    from hsdjax.train.checkpoint import RunComplete
     from hsdjax.train.logging import compilation_notice, compile_seconds
 
     compiled = compile_seconds()
-    with compilation_notice(label):
-        result = run()
+    try:
+        with compilation_notice(label):
+            result = run()
+    except RunComplete as e:
+        print(f"hsdjax {args.command}: {e}")
+        return 0
     wall, compiled = time.perf_counter() - args.started_s, compile_seconds() - compiled
-    return result, f"{wall:.0f} s ({compiled:.0f} s of it compiling)"
+    if (line := said(result)) is not None:
+        print(f"done in {wall:.0f} s ({compiled:.0f} s of it compiling): {line}; outputs in "
+              f"{args.out}")  # fmt: skip
+    return 0
 
 
 def _skill_dir(path: str) -> str:
@@ -164,7 +168,6 @@ def _shipped_skill(robot: str) -> str:
 
 def cmd_train(args, field_names: list[str]) -> int:
     from hsdjax.train import downstream
-    from hsdjax.train.checkpoint import RunComplete
     from hsdjax.train.logging import run_label
 
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
@@ -195,18 +198,14 @@ def cmd_train(args, field_names: list[str]) -> int:
         f"{run.total_samples:,} samples, {run.num_envs} environments each",
         flush=True,
     )
-    label = f"[{run_label(config.to_json())}] "
-    try:
-        train = lambda: downstream.train(config, out_dir=args.out, resume=args.resume)  # noqa: E731
-        result, took = _timed(args, label, train)
-    except RunComplete as e:
-        print(f"hsdjax train: {e}")
-        return 0
-    if result.evaluations:
-        means = result.evaluations[-1]["return_mean"]
-        print(f"done in {took}: final mean return per run {[round(m, 3) for m in means]}; "
-              f"outputs in {args.out}")  # fmt: skip
-    return 0
+
+    def said(result) -> str | None:
+        if result.evaluations:
+            means = [round(m, 3) for m in result.evaluations[-1]["return_mean"]]
+            return f"final mean return per run {means}"
+
+    run = lambda: downstream.train(config, out_dir=args.out, resume=args.resume)  # noqa: E731
+    return _run(args, f"[{run_label(config.to_json())}] ", run, said)
 
 
 def cmd_report(args) -> int:
