@@ -197,7 +197,7 @@ def test_critic_action_input_puts_goal_in_its_own_channel():
 
 
 def _critic_by_numpy(params, obs, onehot, goal, time, channels):
-    """The D2RL twin critic in float64 numpy on the explicit concatenated input (spec 4)."""
+    """The D2RL twin critic in float64 numpy on the explicit concatenated input."""
     if channels:
         action = np.concatenate([(onehot[:, None] * goal[None, :]).ravel(), onehot, [time]])
     else:

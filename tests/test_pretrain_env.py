@@ -23,7 +23,7 @@ from hsdjax.envs.core import maybe_refresh_initial_states, refresh_initial_state
 B = 8
 ROBOTS = pytest.mark.parametrize("name", ["walker", "humanoid"])
 
-# Reference 1.2 / appendix B: raw feature ranges in task_map order, and the 5 primitive groups.
+# Appendix B, as published: raw feature ranges in task_map order, and the 5 primitive groups.
 LOW = {
     "walker": [0.95, -3.0, -1.3, -0.72, -1.3, -0.72, -1.3],
     "humanoid": [-3.0, 0.95, -1.57, -1.57, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0],
@@ -75,7 +75,7 @@ def raw_diff(name, s, target):
 
 
 def distance(name, s, target, mask):
-    """Normalized L2 distance over the mask (reference 1.3), independent of the library."""
+    """Normalized L2 distance over the mask, independent of the library."""
     lo, hi = lo_hi(name)
     d = raw_diff(name, s, target) * 2 / (hi - lo)
     return np.sqrt(np.sum(np.asarray(mask) * d * d, axis=-1))
@@ -197,7 +197,7 @@ def test_registry_and_spec():
         assert (spec.proprio_size, spec.extra_size, spec.goal_feature_size, spec.action_size) == (
             proprio, extra, feats, act,
         )  # fmt: skip
-        assert spec.observation_size == proprio + extra  # 73 and 169 in reference 1.5
+        assert spec.observation_size == proprio + extra  # 73 and 169 in the published code
         assert (spec.action_low, spec.action_high) == (-1.0, 1.0)
         assert abs(spec.control_dt - 0.025) < 1e-9
         assert spec.robot == name and spec.task == "pretrain"

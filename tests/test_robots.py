@@ -22,7 +22,7 @@ from hsdjax.robots import HUMANOID, WALKER, get_robot
 ROBOTS = pytest.mark.parametrize("name", ["walker", "humanoid"])
 CONTROL_DT = 0.025  # reference: one control step is 0.025 s for both robots
 
-# Reference 2.3: the bodies whose cfrc_ext enters S^p, in order.
+# The published code's bodies whose cfrc_ext enters S^p, in order.
 BODIES = {
     "walker": [
         "torso", "right_thigh", "right_leg", "right_foot", "left_thigh", "left_leg", "left_foot",
@@ -35,7 +35,7 @@ BODIES = {
     ],
 }  # fmt: skip
 
-# Reference 2.2: HumanoidPC actuators, (kp, centre deg, halfrange deg).
+# The published HumanoidPC actuators, (kp, centre deg, halfrange deg).
 PD_TABLE = {
     "abdomen_y": (40, -22.5, 52.5),
     "abdomen_z": (40, 0, 45),
@@ -202,7 +202,7 @@ def pd_force(name, u, q):
 
 
 def test_humanoid_actuators_are_pd_servos():
-    """force == clip(kp (centre + halfrange u - q), -kp, kp), no velocity term (reference 2.2)."""
+    """force == clip(kp (centre + halfrange u - q), -kp, kp), no velocity term."""
     m = HUMANOID.mj_model
     d = mujoco.MjData(m)
     rng = np.random.default_rng(0)
@@ -233,7 +233,7 @@ def test_humanoid_actuators_are_pd_servos():
 
 
 def walker_features_reference(m, d):
-    """z, x, pitch and the feet's (x, z) in the torso frame, from MjData (reference 1.2)."""
+    """z, x, pitch and the feet's (x, z) in the torso frame, from MjData."""
     torso = body_id(m, "torso")
     rot = d.xmat[torso].reshape(3, 3)
 
@@ -270,7 +270,7 @@ def wrap(a):
 
 
 def humanoid_features_reference(m, d):
-    """x, z, yaw, pitch and feet in the pelvis' yaw frame, from MjData (reference 1.2)."""
+    """x, z, yaw, pitch and feet in the pelvis' yaw frame, from MjData."""
     w, x, y, z = d.qpos[3:7]
     q = Rotation.from_quat([x, y, z, w])
     twist = Rotation.from_quat(np.array([0, 0, z, w]) / np.hypot(z, w))

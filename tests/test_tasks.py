@@ -390,7 +390,7 @@ def test_pole_balance_failure(robot):
 
 @pytest.mark.parametrize("robot", envs.ROBOTS)
 def test_back_wall_stops_the_robot_walking_backwards(robot):
-    # Reference 3.1: the obstacle courses have a back wall at x = -4 (the published corridor);
+    # As published: the obstacle courses have a back wall at x = -4 (the published corridor);
     # GoalWall and PoleBalance have none. MuJoCo C: the robot thrown backwards from x = -3.
     def min_torso_x(task):
         env = make(robot, task)

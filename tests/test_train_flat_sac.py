@@ -1,4 +1,4 @@
-"""The flat SAC baseline (reference 5.4) on the CPU: config checks, one smoke run of walker/hurdles
+"""The flat SAC baseline on the CPU: config checks, one smoke run of walker/hurdles
 with forward shaping (replay contents, the shaping term by hand, unshaped metrics), evaluation on
 the fixed seeds shared with HSD-3, two independent runs under jax.vmap, and a run stopped by its
 time budget and resumed (bitwise the uninterrupted run).

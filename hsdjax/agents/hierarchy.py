@@ -1,4 +1,4 @@
-"""The high-to-low interface of HSD-3 (reference 5.1 "Translation to the low level", Algorithm 2).
+"""The high-to-low interface of HSD-3 (Algorithm 2; the published translation to the low level).
 
 A high-level action is a goal-space index F (into ``goal_space.subsets``, the 31 unions of
 primitives) and a goal g in [-1, 1]^n, 0 outside F's mask. The skill policy pre-trained by

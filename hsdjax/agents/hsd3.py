@@ -1,66 +1,10 @@
 """The HSD-3 high-level agent (Algorithm 2): networks and pure SAC updates for the factorized
-action (F, g) of a goal-space index F and a goal g in that space (appendix D.1, spec 5.1).
+action (F, g) of a goal space's index F and a goal g in that space (appendix D.1).
 
-No environment and no training loop here: the loop (option bookkeeping, DynE-style dense rewards,
-translation of (F, g) for the low-level policy) builds ``HSD3Batch`` batches and calls
-``HSD3.update``.
-
-Networks (spec 4), all D2RL ``SkipMLP`` trunks of ``hidden`` units:
-- ``TaskPolicy`` pi_f(F|s): logits over the N goal spaces (N = 31 subsets).
-- ``SubgoalPolicy`` pi_g(g|s, F): one tanh-Gaussian head per goal space, N x n outputs (n =
-  ``goal_space.dim``), log-std clipped to [-5, 2]. It does not take F as input; the head of F is
-  selected. Coordinates outside F's feature mask are set to exactly 0 and excluded from log-probs.
-- ``SubsetGoalCritic`` Q_k(s, F, g, time), k = 1, 2 (``TwinQ``): the input is
-  concat[obs, one_hot(F) (x) g (N*n numbers: one input channel per goal space), one_hot(F), time].
-  ``time`` is the step index within the current option (DynE-style dense updates); the critic sees
-  the batch's ``time`` in its regression, and time = 0 wherever a new high-level action is being
-  chosen (the target at s', the actor loss), as in the published code. Policies get no time input
-  (the published ones get a constant 0, the same function).
-
-Losses (B = batch, p_F = pi_f(F|s), H = entropy of pi_f, one reparameterized g^F ~ pi_g(.|s, F) per
-head, lp_F = log pi_g(g^F|s, F) / |F| = the MEAN of the per-dimension tanh-Gaussian log-probs over
-F's active dimensions; alpha_c (N,) and alpha_d are the continuous / discrete temperatures):
-- V(s') = sum_F p_F(s') [min_k Qtarg_k(s', F, g^F, 0) - alpha_c[F] lp_F(s')]
-          + alpha_d (H(s') - log N)
-  y = reward + discount * (1 - terminal) * V(s'), with ``discount`` the per-transition bootstrap
-  factor (gamma^(k+1) for dense updates; the plain gamma for one-transition-per-option updates).
-- critic:  sum_k mean_B (Q_k(s, F, g, time) - y)^2  (``sac.critic_loss``).
-- actor:   mean_B { sum_F p_F [alpha_c[F] lp_F - min_k Q_k(s, F, g^F, 0)] - alpha_d (H - log N) },
-  differentiated w.r.t. both policies (exact expectation over F, reparameterized g^F).
-- alpha_c: -mean_B sum_F p_F alpha_c[F] (lp_F + target_c),  target_c = -target_entropy_factor_c.
-- alpha_d:  alpha_d (mean_B H - target_d),                   target_d = target_entropy_factor_d
-  * log N.
-  Temperatures are stored as log alpha and optimized with Adam; the losses are written in alpha
-  itself, as in the spec (5.1) and the published code (``sac.alpha_loss`` uses log alpha instead:
-  the gradient w.r.t. log alpha has the same sign, scaled by alpha). Everything but the temperature
-  is gradient-stopped in the temperature losses.
-
-Where the sources differ, and what is done here:
-- Continuous target entropy. Table 5 gives H^g = -1; the spec says "-1 per active dimension". As
-  lp_F is already normalized by |F| (a per-dimension log-prob), a target of -1 per active dimension
-  on the summed log-prob (-|F|) is the constant -1 on lp_F, so both agree: target_c =
-  -target_entropy_factor_c for every goal space (the published code does exactly this).
-- Discrete entropy term. D.1 derives V with + alpha H(pi_f) and then subtracts the uniform
-  policy's entropy log N "to ensure negative signage"; the spec's alpha_d (H - log N) is the same
-  thing. Appendix and spec agree; this sign and normalization are used in V and in the actor loss.
-- D.1 writes beta^F / |F| log pi_g(g|s, F) with the summed log-prob; here alpha_c[F] * lp_F with
-  the averaged one, the same number. D.1 has an expectation over g; one sample per head is used.
-- Learning rates. Table 5 lists lambda_Q 1e-3, lambda_f 3e-3 (Walker), lambda_g 3e-3 and 1e-3 for
-  both temperatures; the published Walker config (spec 5.1) uses 1e-4 (Q), 3e-4 (pi_f), 3e-4
-  (pi_g) and 1e-4 (temperatures). The defaults follow the published config.
-
-The same agent runs the single-goal-space and bandit variants (reference 5.2, 5.3): SD is
-``allowed`` = one goal space (then p_F = 1, H = 0 and log N_allowed = 0, so the losses reduce to a
-plain continuous SAC on g with temperature alpha_c[F]: pi_f's logits are masked, so neither it nor
-alpha_d gets a gradient); HSD-Bandit is ``HSD3State.uniform`` = 1 (F uniform over the allowed goal
-spaces in acting; in the losses p_F is one-hot on the transition's own F, as in the published hsdb
-agent, so each transition is a plain continuous SAC step of its F's head, and pi_f and alpha_d are
-unused). Both are data in the state, not compile-time switches, so HSD-3, SD and HSD-Bandit runs
-share one compiled program. The training loop picks F at evaluation for the bandit.
-
-Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = polyak 0.995), as in
-``sac.py``. ``terminal = 1`` means: do not bootstrap (the training loop sets it when the option's
-reward window ended in a real terminal state).
+No environment and no training loop here: the loop builds ``HSD3Batch`` batches and calls
+``HSD3.update``. SD and HSD-Bandit are data in the state (``allowed``, ``uniform``), not
+compile-time switches. The derivation of the losses, the choices where the appendix and the
+published code differ, and the variants are in ``docs/hsd3.md``.
 """
 
 from __future__ import annotations
@@ -119,7 +63,7 @@ def _static(default: Any) -> Any:
 
 @struct.dataclass
 class HSD3Config:
-    """HSD-3 high-level hyper-parameters (frozen, static under jit); Walker defaults (spec 5.1)."""
+    """HSD-3 high-level hyper-parameters (frozen, static under jit); published Walker defaults."""
 
     hidden: int = _static(256)
     depth: int = _static(4)
@@ -138,7 +82,7 @@ class HSD3Config:
     # losses) or "uniform" (HSD-Bandit: F uniform over the allowed spaces, pi_f, alpha_d unused).
     task_choice: str = _static("learned")
     # The critic's goal input: one channel per goal space (HSD-3, HSD-Bandit per appendix E) or
-    # "plain" concat[g, one_hot(F), time] (the published HSD-Bandit's critic, reference 5.2).
+    # "plain" concat[g, one_hot(F), time] (the published HSD-Bandit's critic).
     critic_input: str = _static("channels")
 
     def __post_init__(self) -> None:

@@ -13,7 +13,7 @@ Conventions:
 - Polyak averaging is ``target <- (1 - tau) target + tau online`` (tau 0.005 = the published
   code's polyak 0.995).
 - Defaults follow the appendix's Table 3 (all learning rates 1e-3, initial alpha 0.1, hidden 1024,
-  4 layers). The published configs use 1e-4 (spec 1.8); pass it explicitly to match them.
+  4 layers). The published configs use 1e-4; pass it explicitly to match them.
   The discount default 0.99 suits the high level and baselines; pre-training uses 1 - 1/72.
 """
 

@@ -12,7 +12,7 @@ absolute target (`agents.hierarchy`), and the frozen skill acts deterministicall
 mean) on concat[S^p, target - s^g, mask of F] for the option's steps.
 
 High-level transitions (on-device replay, `hsdjax.replay`):
-  dense_updates=True (default; reference 5.1 "DynE-style dense updates"): every environment step
+  dense_updates=True (default; the published "DynE-style dense updates"): every environment step
   of an option of L steps (L = c, or fewer if the episode ended inside it) is one transition,
   stored when the option ends. For in-option step i (= `time`, the critic's extra input):
       obs      = high-level observation at step i
@@ -72,7 +72,7 @@ TASK_ACTION_INTERVAL = {"pole_balance": 1}
 # The high-level methods this trainer runs (SD* is a sweep of SD runs: `hsdjax.train.downstream`).
 METHODS = ("hsd3", "sd", "hsd_bandit")
 
-# HSD-Bandit's sliding window of finished episodes (reference 5.2: window 500).
+# HSD-Bandit's sliding window of finished episodes (published: window 500).
 BANDIT_WINDOW = 500
 
 
@@ -403,7 +403,7 @@ class HSD3Trainer(offpolicy.OffPolicyTrainer):
         flat = jax.tree.map(lambda x: x.reshape((n * c, *x.shape[2:])), transitions)
         option = option.replace(step=jnp.where(end, 0, i + 1))
 
-        # Every finished episode, time limits included (reference 5.2's wording; the released
+        # Every finished episode, time limits included (the published description; the released
         # code skips timeouts, see the README's deviations).
         bandit = ts.bandit.add(nxt.done > 0, option.subset, ts.episode_return + reward)
         episode_return, stats = offpolicy.episode_stats(nxt, reward, ts.episode_return)

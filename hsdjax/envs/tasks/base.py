@@ -43,7 +43,7 @@ from hsdjax.envs import physics
 from hsdjax.envs.core import EnvSpec, Observation, RobotEnv, State, tree_where
 from hsdjax.robots import Robot
 
-CORRIDOR_HALF_WIDTH = 8.0  # reference 3.1: obstacles and side walls span y in [-8, 8]
+CORRIDOR_HALF_WIDTH = 8.0  # as published: obstacles and side walls span y in [-8, 8]
 BACK_WALL_X = -4.0
 PARK_Z = -50.0  # pool geoms with no obstacle to show wait here, out of everyone's reach
 OBSTACLE_RGBA = (0.8, 0.3, 0.3, 1.0)
@@ -372,7 +372,7 @@ def check_range(name: str, lo_hi: tuple[float, float], minimum: float = 0.0) -> 
 
 
 def sample_line(key: jax.Array, count: int, first: float, spacing: tuple[float, float]):
-    """Positions x_0 = first + U(spacing), x_(i+1) = x_i + U(spacing) (reference 3.2)."""
+    """Positions x_0 = first + U(spacing), x_(i+1) = x_i + U(spacing)."""
     gaps = jax.random.uniform(key, (count,), minval=spacing[0], maxval=spacing[1])
     return first + jnp.cumsum(gaps)
 

@@ -1,4 +1,4 @@
-"""Gaps (appendix A, reference 3.6): platforms separated by gaps whose floor is lava.
+"""Gaps (appendix A): platforms separated by gaps whose floor is lava.
 
 There is no floor. The robot starts on a platform spanning x in [-8, 4]; from x = 4 gaps of
 width U(0.2, 0.7) and platforms of length U(0.5, 2.5) (Humanoid U(1.0, 2.5)) alternate, all

@@ -1,4 +1,4 @@
-"""GoalWall (appendix A, reference 3.7): kick a ball into a target on a wall, 250 steps.
+"""GoalWall (appendix A): kick a ball into a target on a wall, 250 steps.
 
 A ball (radius 0.15 m, 0.1 kg) lies 2.5 m ahead of the Walker (1 m ahead of the Humanoid); a
 wall stands 4 m behind the ball with a circular target of 0.8 m diameter centred 1 m above the
@@ -192,7 +192,7 @@ class GoalWall(TaskEnv):
 
 def scene_model(env: GoalWall, published_ball_condim: int | None = None) -> mujoco.MjModel:
     """`env`'s MuJoCo model built again: as the environment has it (None), or with the published
-    ball (reference 3.7: priority 1 and `published_ball_condim` for every contact it makes, no
+    ball (as published: priority 1 and `published_ball_condim` for every contact it makes, no
     pairs), for comparisons with the published contacts (tests, `benchmarks/goal_wall_ball.py`).
     Geom, body and joint ids are the same in both."""
     spec = env.scene_spec(env.robot)

@@ -1,4 +1,4 @@
-"""Hurdles (appendix A, reference 3.2): boxes across the corridor, +1 per hurdle passed.
+"""Hurdles (appendix A): boxes across the corridor, +1 per hurdle passed.
 
 Hurdle i stands at x_i (x_0 = 1 + U(3, 6), then spacing U(3, 6)) with half-height h ~ U(0.1,
 0.3) and its centre at h/2 + 0.01, the published geometry: its top is at 1.5 h + 0.01, in [0.16,

@@ -1,4 +1,4 @@
-"""HurdlesLimbo (appendix A, reference 3.4): hurdles and limbo bars in alternation.
+"""HurdlesLimbo (appendix A): hurdles and limbo bars in alternation.
 
 Obstacle i is a hurdle for even i (geometry of `hurdles`) and a bar for odd i (geometry of
 `limbo`), spaced U(3, 6) as in both. S^+ = [type (0 hurdle, 1 bar), distance to the next

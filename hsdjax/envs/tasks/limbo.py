@@ -1,4 +1,4 @@
-"""Limbo (appendix A, reference 3.3): bars to pass under, +1 per bar passed.
+"""Limbo (appendix A): bars to pass under, +1 per bar passed.
 
 Bars are capsules of radius 0.1 across the corridor at x_i (spaced as hurdles). Bar i's lower
 edge is at H_i ~ U(1.2, 1.5) m for the Walker (appendix A) and U(1.0, 1.3) m for the Humanoid,

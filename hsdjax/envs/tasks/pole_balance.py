@@ -1,4 +1,4 @@
-"""PoleBalance (appendix A, reference 3.8): keep a pole upright on the robot, +1 per step.
+"""PoleBalance (appendix A): keep a pole upright on the robot, +1 per step.
 
 A capsule pole (0.5 m, 0.5 kg) is attached to the top of the robot's topmost body: the
 Walker's torso through a hinge about y, the Humanoid's head through a ball joint (limited to

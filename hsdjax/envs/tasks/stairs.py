@@ -1,4 +1,4 @@
-"""Stairs (appendix A, reference 3.5): 10 steps up, a platform, 10 steps down.
+"""Stairs (appendix A): 10 steps up, a platform, 10 steps down.
 
 From x = 3 the course packs, without gaps, 10 steps of heights 0.2, 0.4, ..., 2.0, a 6 m
 platform at 2.0 m and 10 steps of heights 2.0, 1.8, ..., 0.2 (the first one flush with the
