@@ -5,7 +5,7 @@
     hsdjax pretrain --robot walker --batch-size 64 --env ctrl_cost=0.001 --out runs/small
     hsdjax plot runs/walker                                  # learning curves to PNG
     hsdjax train --robot walker --task hurdles --method hsd3 --skills runs/walker --seeds 9
-        --preset paper --out runs/hurdles-hsd3     # methods: hsd3 sd sd_star hsd_bandit sac
+        --preset paper --out runs/hurdles-hsd3     # methods: hsd3 sd sd_star hsd_bandit sac se
     hsdjax report runs/ --out runs/report                    # curves + Table-1 markdown
     hsdjax pipeline --robot walker --out runs/pipeline       # pre-train, train, report
     hsdjax render --robot walker --task hurdles --out walker_hurdles.mp4   # or .gif, .png (strip)
@@ -170,9 +170,9 @@ def cmd_train(args, field_names: list[str]) -> int:
     overrides = {n: getattr(args, n) for n in field_names if getattr(args, n) is not None}
     env_overrides = _env_overrides(args)
     skill = None
-    if args.method == "sac" and args.skills is not None:
-        raise UsageError("--method sac trains without skills; drop --skills")
-    if args.method != "sac":
+    if args.method not in downstream.SKILL_METHODS and args.skills is not None:
+        raise UsageError(f"--method {args.method} trains without skills; drop --skills")
+    if args.method in downstream.SKILL_METHODS:
         skill = _skill_dir(args.skills) if args.skills is not None else _shipped_skill(args.robot)
     spaces = tuple(g for g in (args.goal_spaces or "").split(",") if g)
     if args.goal_spaces is not None and not spaces:  # as `pipeline --tasks ,`: not the default
@@ -424,7 +424,7 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
         "--skills",
         default=None,
         help="pre-training run directory (or its skill/); default: the robot's shipped skill "
-        "(hsdjax.skills); not for sac",
+        "(hsdjax.skills); not for sac or se",
     )
     p.add_argument("--seeds", type=int, default=1, help="independent runs in one program")
     p.add_argument(
@@ -448,6 +448,7 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
         help="environment override, e.g. episode_length=500 (repeatable)",
     )
     from hsdjax.train import flat_sac, hsd3
+    from hsdjax.train import switching_ensemble as se
 
     def presets(module):  # the Walker's Hurdles: the tasks share every preset value but c
         return {name: functools.partial(module.preset, name, task="hurdles")
@@ -455,7 +456,8 @@ def _add_train(p: argparse.ArgumentParser) -> dict:
 
     return {"field_names": _config_options(
         p, (HSD3TrainConfig, presets(hsd3), "HSD-3/SD/HSD-Bandit"),
-        (FlatSACConfig, presets(flat_sac), "SAC"))}  # fmt: skip
+        (FlatSACConfig, presets(flat_sac), "SAC"),
+        (se.SwitchingEnsembleConfig, presets(se), "SE"))}  # fmt: skip
 
 
 def _add_report(p: argparse.ArgumentParser) -> dict:

@@ -8,7 +8,8 @@
 Methods (`METHODS`): "hsd3", "sd" (one goal space, the full one by default), "sd_star" (SD on
 every goal space of `goal_spaces`, default all 31; `hsdjax report` picks the best per task and
 lists the sweep), "hsd_bandit" (all run by `hsdjax.train.hsd3`'s trainer with the pre-trained
-skill) and "sac" (`hsdjax.train.flat_sac`, no skill).
+skill), "sac" (`hsdjax.train.flat_sac`, no skill) and "se" (the Switching Ensemble,
+`hsdjax.train.switching_ensemble`, no skill).
 
 R independent runs (`seeds`, times the swept goal spaces for "sd_star"), each with its own
 parameters, replay, environments and keys, are one state with a leading axis R: `jax.vmap` of the
@@ -47,6 +48,7 @@ from hsdjax import goal_spaces as gs
 from hsdjax.robots import get_robot
 from hsdjax.train import driver, flat_sac
 from hsdjax.train import hsd3 as hsd3_train
+from hsdjax.train import switching_ensemble as se_train
 from hsdjax.train.checkpoint import (
     Checkpointer,
     Skill,
@@ -67,12 +69,15 @@ from hsdjax.train.config_checks import (
     overrides_from_json,
 )
 
-METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac")
+METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit", "sac", "se")
 SKILL_METHODS = ("hsd3", "sd", "sd_star", "hsd_bandit")
+# The methods without a skill, by their trainer's module (`preset`, `make_trainer`) and config.
+FLAT_METHODS = {"sac": flat_sac, "se": se_train}
+FLAT_CONFIGS = {"sac": flat_sac.FlatSACConfig, "se": se_train.SwitchingEnsembleConfig}
 EVAL_SEED = hsd3_train.EVAL_SEED
 RUN_AXIS = "runs"  # the vmap axis of independent runs in `MultiRun.chunk`
 
-RunConfig = hsd3_train.HSD3TrainConfig | flat_sac.FlatSACConfig
+RunConfig = hsd3_train.HSD3TrainConfig | flat_sac.FlatSACConfig  # SE's subclasses FlatSACConfig
 
 
 def goal_space_names(robot: str) -> tuple[str, ...]:
@@ -109,16 +114,18 @@ class DownstreamConfig:
         check_ints(self, ("seeds",), 1)
         check_ints(self, ("checkpoint_every",), 0)
         check_time_budget(self)
-        want = flat_sac.FlatSACConfig if self.method == "sac" else hsd3_train.HSD3TrainConfig
-        if not isinstance(self.run, want):
+        want = FLAT_CONFIGS.get(self.method, hsd3_train.HSD3TrainConfig)
+        if type(self.run) is not want:
             raise ValueError(f"method {self.method!r} needs a {want.__name__}")
         self.run.validate()
         check_seed(self.run.seed, count=self.seeds)  # run r has seed + r
-        if self.method == "sac":
+        if self.method in FLAT_METHODS:
             if self.goal_spaces:
-                raise ValueError("method 'sac' has no goal spaces; drop goal_spaces")
+                raise ValueError(f"method {self.method!r} has no goal spaces; drop goal_spaces")
             if self.skill is not None:  # silently ignoring it would hide a mistyped --method
-                raise ValueError("method 'sac' trains without skills; drop skill (--skills)")
+                raise ValueError(
+                    f"method {self.method!r} trains without skills; drop skill (--skills)"
+                )
             return
         if self.skill is None:
             raise ValueError(f"method {self.method!r} needs a pre-trained skill (skill=DIR)")
@@ -130,7 +137,7 @@ class DownstreamConfig:
     def runs(self) -> list[dict]:
         """[{"seed", "goal_space"}] per run; goal_space None where the method's default."""
         seeds = [self.run.seed + i for i in range(self.seeds)]
-        if self.method == "sac":
+        if self.method in FLAT_METHODS:
             return [{"seed": s, "goal_space": None} for s in seeds]
         names = self.space_names()
         unknown = [g for g in self.goal_spaces if g not in names]
@@ -168,7 +175,7 @@ class DownstreamConfig:
         """The configuration `to_json` wrote (a run's config.json or checkpoint config)."""
         method = d.get("method")
         check_choice("method", method, METHODS)
-        cls = flat_sac.FlatSACConfig if method == "sac" else hsd3_train.HSD3TrainConfig
+        cls = FLAT_CONFIGS.get(method, hsd3_train.HSD3TrainConfig)
         run = dict(d["run"])
         run.pop("interval", None)  # HSD3TrainConfig.to_json adds c, derived from the fields
         run["env_overrides"] = overrides_from_json(run.get("env_overrides", {}))
@@ -210,8 +217,8 @@ def make_config(
             f"goal_spaces={goal_spaces!r} must be a tuple of goal-space names, e.g. "
             f"{tuple(g for g in goal_spaces.split(',') if g)!r}"
         )
-    if method == "sac":
-        run = flat_sac.preset(preset, robot, task, **overrides)
+    if method in FLAT_METHODS:
+        run = FLAT_METHODS[method].preset(preset, robot, task, **overrides)
     else:
         inner = "sd" if method == "sd_star" else method
         run = hsd3_train.preset(preset, robot, task, method=inner, **overrides)
@@ -242,7 +249,7 @@ class MultiRun(CompiledCalls):
         return len(self.config.runs())
 
     def _init_one(self, key, env_states, per_run):
-        if self.config.method == "sac":
+        if self.config.method in FLAT_METHODS:
             return self.trainer.init_from_envs(key, env_states)
         return self.trainer.init_from_envs(key, env_states, per_run["allowed"], per_run["uniform"])
 
@@ -250,7 +257,7 @@ class MultiRun(CompiledCalls):
         """Per run, as data (so HSD-3, SD and HSD-Bandit share one program): the goal-space mask
         and whether F is uniform in training (HSD-Bandit)."""
         r = self.num_runs
-        if self.config.method == "sac":
+        if self.config.method in FLAT_METHODS:
             return {"allowed": jnp.zeros((r, 1)), "uniform": jnp.zeros((r,))}  # unused
         uniform = float(self.config.method == "hsd_bandit")
         return {"allowed": jnp.asarray(self.config.allowed()), "uniform": jnp.full((r,), uniform)}
@@ -355,8 +362,8 @@ def make_multirun(
     """The method's trainer (the skill loaded from `config.skill` unless given) and its R-run
     vmapped functions. `compiler_options`: XLA options (e.g. `hsd3.FAST_COMPILE`)."""
     config.validate()
-    if config.method == "sac":
-        trainer = flat_sac.make_trainer(config.run, compiler_options)
+    if config.method in FLAT_METHODS:
+        trainer = FLAT_METHODS[config.method].make_trainer(config.run, compiler_options)
     else:
         skill = load_skill(config.skill) if skill is None else skill
         trainer = hsd3_train.make_trainer(config.run, skill, compiler_options)

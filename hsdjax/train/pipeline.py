@@ -109,14 +109,12 @@ class PipelineConfig:
         self, task: str, method: str, skill: str | None, goal_spaces: tuple[str, ...] = ()
     ) -> downstream.DownstreamConfig:
         overrides = dict(self.train_overrides)
-        if method == "sac":  # HSD-3's fields that flat SAC does not have are dropped for it
-            from hsdjax.train.flat_sac import FlatSACConfig
-
-            valid = {f.name for f in dataclasses.fields(FlatSACConfig)}
+        if method in downstream.FLAT_METHODS:  # HSD-3's fields that SAC, SE lack: dropped
+            valid = {f.name for f in dataclasses.fields(downstream.FLAT_CONFIGS[method])}
             overrides = {k: v for k, v in overrides.items() if k in valid}
         return downstream.make_config(
             method, robot=self.robot, task=task, preset=self.train_preset, seeds=self.seeds,
-            skill=None if method == "sac" else skill, goal_spaces=goal_spaces,
+            skill=None if method in downstream.FLAT_METHODS else skill, goal_spaces=goal_spaces,
             checkpoint_every=self.checkpoint_every,
             time_budget_min=self.train_time_budget_min, **overrides,
         )  # fmt: skip

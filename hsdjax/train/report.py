@@ -33,7 +33,14 @@ from hsdjax.train import goal_space_choices
 # Table 1's column order (hsdjax.envs.BENCHMARK_TASKS; not imported, which would load JAX and
 # MuJoCo into a report of JSON files).
 TASK_ORDER = ("hurdles", "limbo", "hurdles_limbo", "stairs", "gaps", "goal_wall", "pole_balance")
-METHODS = {"hsd3": "HSD-3", "sd": "SD", "sd_star": "SD*", "hsd_bandit": "HSD-Bandit", "sac": "SAC"}
+METHODS = {
+    "hsd3": "HSD-3",
+    "sd": "SD",
+    "sd_star": "SD*",
+    "hsd_bandit": "HSD-Bandit",
+    "sac": "SAC",
+    "se": "SE",
+}
 # Per-run config fields (config.json's "run") that do not change what is learned: runs differing
 # only in these pool; any other difference (a preset value, forward shaping, env overrides) is a
 # different experiment and is an error to pool.
