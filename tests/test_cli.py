@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hsdjax.cli import main
-from hsdjax.train import pipeline
+from hsdjax.train import downstream, pipeline
 
 
 def _exit_message(argv, status: int | None = None) -> str:
@@ -70,7 +70,7 @@ def test_pipeline_presets_and_errors():
     tiny = pipeline.preset("tiny")
     assert tiny.methods == ("hsd3", "sac") and tiny.seeds == 2
     paper = pipeline.preset("paper")
-    assert len(paper.tasks) == 7 and len(paper.methods) == 5
+    assert len(paper.tasks) == 7 and paper.methods == downstream.METHODS  # SE included
     assert paper.pretrain_config().preset == "paper"
     assert paper.train_config("stairs", "sd_star", "skills").run.preset == "paper"
     # The paper's seeds, SD* in stages that together sweep every goal space once.

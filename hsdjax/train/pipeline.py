@@ -10,7 +10,7 @@ report (`hsdjax pipeline`).
 Presets (`PIPELINE_PRESETS`): "tiny" (the default: 10-20 minutes on 2 CPU cores, every stage
 real and nothing learned), "gpu" (one GPU, about 65 minutes: the `fast` skill preset for 5
 minutes, then HSD-3 and SAC with the `parallel` preset on Hurdles, Stairs and PoleBalance, 3
-seeds, 10 minutes each) and "paper" (Table 3 skills, all five methods on all seven tasks, Table 5
+seeds, 10 minutes each) and "paper" (Table 3 skills, all six methods on all seven tasks, Table 5
 / appendix E settings, the paper's 9 seeds for the Walker and 3 for the Humanoid, SD* in stages
 of a few goal spaces each: `sd_star_spaces_per_stage`). A stage whose outputs exist is skipped
 (its skill.json / final_evaluation.json, unless that run was stopped by
