@@ -32,9 +32,9 @@ from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax import replay
 from hsdjax.agents import sac as sac_lib
+from hsdjax.agents.skill import export_skill
 from hsdjax.nets import SkipQ
-from hsdjax.train import driver
-from hsdjax.train.checkpoint import export_skill
+from hsdjax.train import driver, offpolicy
 from hsdjax.train.config_checks import (
     check_choice,
     check_dtypes,
@@ -483,20 +483,19 @@ class Pretrainer:
         """`updates_per_iter` SAC (and controllability) updates, skipped during warm-up."""
         cfg = self.config
 
-        def updates(ts: TrainState):
-            def one(carry, key):
-                sac_state, reach = carry
-                k_sample, k_sac, k_reach = jax.random.split(key, 3)
-                batch = replay.sample(ts.replay, k_sample, self.local_batch)
-                sac_state, metrics = self.sac.update(sac_state, batch, k_sac)
-                reach, reach_loss = self.reach_update(reach, sac_state.actor_params, batch, k_reach)
-                return (sac_state, reach), {**metrics, "reach_loss": self.sac._mean(reach_loss)}
+        def update(carry, batch, k_sac, k_reach):
+            sac_state, reach = carry
+            sac_state, metrics = self.sac.update(sac_state, batch, k_sac)
+            reach, reach_loss = self.reach_update(reach, sac_state.actor_params, batch, k_reach)
+            return (sac_state, reach), {**metrics, "reach_loss": self.sac._mean(reach_loss)}
 
+        def updates(ts: TrainState):
             key, k = jax.random.split(ts.key)
-            (sac_state, reach), metrics = jax.lax.scan(
-                one, (ts.sac, ts.reach), jax.random.split(k, cfg.updates_per_iter)
-            )
-            metrics = {f"learn/{k}": jnp.mean(v) for k, v in metrics.items()}
+            (sac_state, reach), metrics = offpolicy.scan_updates(
+                update, (ts.sac, ts.reach), ts.replay, k, cfg.updates_per_iter,
+                self.local_batch, update_keys=2,
+            )  # fmt: skip
+            metrics = {f"learn/{name}": v for name, v in metrics.items()}
             return ts.replace(sac=sac_state, reach=reach, key=key), metrics
 
         def skip(ts: TrainState):
