@@ -31,9 +31,9 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import device_facts, write_rows  # noqa: E402
 
+from hsdjax.agents.skill import export_skill  # noqa: E402
 from hsdjax.train import downstream, make_pretrain  # noqa: E402
 from hsdjax.train import preset as pretrain_preset  # noqa: E402
-from hsdjax.train.checkpoint import export_skill  # noqa: E402
 
 
 def fresh_skill(robot: str, hidden: int, directory: Path) -> Path:

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hsdjax import goal_spaces as gs
-from hsdjax.train.checkpoint import POLICY_FILE, load_skill, skill_directory, write_skill
+from hsdjax.agents.skill import POLICY_FILE, load_skill, skill_directory, write_skill
 from hsdjax.train.pretrain import SkillPretrainConfig, make_pretrain
 
 SKILLS = Path(__file__).resolve().parents[1] / "skills"

@@ -145,7 +145,7 @@ def _run(args, label: str, run, said) -> int:
 
 def _skill_dir(path: str) -> str:
     """A pre-training run directory (with skill/ inside) or the skill directory itself."""
-    from hsdjax.train.checkpoint import SKILL_FILE, skill_directory
+    from hsdjax.agents.skill import SKILL_FILE, skill_directory
 
     p = Path(path)
     if (skill_directory(p) / SKILL_FILE).exists():
@@ -333,8 +333,9 @@ def _render_run(args) -> int:
     import jax
 
     from hsdjax import render
+    from hsdjax.agents.skill import SKILL_FILE, load_skill
     from hsdjax.train import playback
-    from hsdjax.train.checkpoint import SKILL_FILE, has_checkpoint, load_skill
+    from hsdjax.train.checkpoint import has_checkpoint
     from hsdjax.train.compiled import FAST_COMPILE
 
     if args.overview:

@@ -4,8 +4,7 @@ The files live in the repository's top-level `skills/<robot>/` (`hsdjax/_skills`
 a wheel or a non-editable install carries them, as it does the MJCF): the exported `skill.json`
 and `policy.msgpack` of a pre-training run, its `final_evaluation.json` (success, final distance
 and controllability per goal space, 50 goals each) and `config.json`. `skills/README.md` says how
-each was trained and what it reaches. This module sits beside `hsdjax.cli`: it reads skills with
-`hsdjax.train.checkpoint`.
+each was trained and what it reaches; `hsdjax.agents.skill` reads them.
 """
 
 from __future__ import annotations
@@ -37,8 +36,8 @@ def path(robot: str) -> Path:
 
 
 def load(robot: str):
-    """`robot`'s shipped skill as a `hsdjax.train.checkpoint.Skill` (deterministic policy)."""
-    from hsdjax.train.checkpoint import load_skill
+    """`robot`'s shipped skill as a `hsdjax.agents.skill.Skill` (deterministic policy)."""
+    from hsdjax.agents.skill import load_skill
 
     return load_skill(path(robot))
 

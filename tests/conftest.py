@@ -119,7 +119,7 @@ def skill_dir(tmp_path_factory):
     import jax
     import jax.numpy as jnp
 
-    from hsdjax.train.checkpoint import export_skill
+    from hsdjax.agents.skill import export_skill
     from hsdjax.train.pretrain import make_pretrain, preset
 
     trainer = make_pretrain(preset("walker", "smoke", hidden=16))

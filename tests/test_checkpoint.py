@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from hsdjax.agents.skill import POLICY_FILE, SKILL_FILE, load_skill
 from hsdjax.cli import main
-from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, load_skill
 
 SKILL = Path(__file__).parents[1] / "docs/results/walker_cpu_skill/skill"  # a Walker skill
 

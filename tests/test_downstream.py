@@ -22,9 +22,10 @@ import numpy as np
 import pytest
 
 from hsdjax import goal_spaces as gs
+from hsdjax.agents.skill import export_skill, skill_digest
 from hsdjax.train import downstream, make_pretrain
 from hsdjax.train import preset as pretrain_preset
-from hsdjax.train.checkpoint import Checkpointer, export_skill, skill_digest
+from hsdjax.train.checkpoint import Checkpointer
 from hsdjax.train.hsd3 import FAST_COMPILE, BanditWindow, make_trainer
 from hsdjax.train.report import report
 
@@ -184,7 +185,7 @@ def test_bandit_window_by_hand():
 
 
 def test_bandit_evaluates_its_best_arm(skill_dir):
-    from hsdjax.train.checkpoint import load_skill
+    from hsdjax.agents.skill import load_skill
 
     skill = load_skill(skill_dir)
     config = downstream.make_config("hsd_bandit", preset="smoke", skill=skill_dir).run

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from hsdjax import skills
+from hsdjax.agents.skill import POLICY_FILE, SKILL_FILE, load_skill, write_skill
 from hsdjax.cli import main
-from hsdjax.train.checkpoint import POLICY_FILE, SKILL_FILE, load_skill, write_skill
 
 
 def _ship(skill_dir, root, robot="walker", dtype="float32"):

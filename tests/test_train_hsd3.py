@@ -23,8 +23,8 @@ import pytest
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
 from hsdjax.agents import hierarchy as hier
+from hsdjax.agents.skill import load_skill
 from hsdjax.train import downstream
-from hsdjax.train.checkpoint import load_skill
 from hsdjax.train.hsd3 import (
     EVAL_SEED,
     FAST_COMPILE,

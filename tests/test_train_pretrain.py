@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 
 from hsdjax import goal_spaces as gs
+from hsdjax.agents.skill import load_skill
 from hsdjax.train import PRESET_NAMES, SkillPretrainConfig, driver, make_pretrain, preset, pretrain
-from hsdjax.train.checkpoint import Checkpointer, load_skill, supports_partial_restore
+from hsdjax.train.checkpoint import Checkpointer, supports_partial_restore
 from hsdjax.train.logging import RunLogger
 from hsdjax.train.pretrain import Pretrainer
 

@@ -123,7 +123,7 @@ def skill_input(goal_space: GoalSpace, option: Option, obs: Observation) -> Arra
 
 
 def skill_action(skill, obs: Array, params=None) -> Array:
-    """Deterministic low-level action tanh(mean) of a loaded skill (``checkpoint.Skill``).
+    """Deterministic low-level action tanh(mean) of a loaded skill (``agents.skill.Skill``).
 
     ``params`` (default ``skill.params``) lets a jitted caller pass the skill's parameters as an
     argument instead of baking them into the program as constants; the result equals

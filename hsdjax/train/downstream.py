@@ -43,11 +43,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from hsdjax import goal_spaces as gs
+from hsdjax.agents.skill import Skill, load_skill, skill_digest, skill_directory
 from hsdjax.robots import get_robot
 from hsdjax.train import driver, flat_sac
 from hsdjax.train import hsd3 as hsd3_train
 from hsdjax.train import switching_ensemble as se_train
-from hsdjax.train.checkpoint import Skill, load_skill, skill_digest, skill_directory
 from hsdjax.train.compiled import CompiledCalls
 from hsdjax.train.config_checks import (
     check_choice,

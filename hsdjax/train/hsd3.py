@@ -56,8 +56,8 @@ from hsdjax import envs as envs_lib
 from hsdjax import replay, simhash
 from hsdjax.agents import hierarchy as hier
 from hsdjax.agents import hsd3 as hsd3_lib
+from hsdjax.agents.skill import Skill
 from hsdjax.train import offpolicy
-from hsdjax.train.checkpoint import Skill
 from hsdjax.train.compiled import FAST_COMPILE
 from hsdjax.train.config_checks import check_choice, with_overrides
 from hsdjax.train.offpolicy import PRESET_NAMES

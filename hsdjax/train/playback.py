@@ -33,14 +33,9 @@ import numpy as np
 
 from hsdjax import envs as envs_lib
 from hsdjax import goal_spaces as gs
+from hsdjax.agents.skill import Skill, skill_directory
 from hsdjax.train import downstream
-from hsdjax.train.checkpoint import (
-    Checkpointer,
-    Skill,
-    has_checkpoint,
-    skill_directory,
-    supports_partial_restore,
-)
+from hsdjax.train.checkpoint import Checkpointer, has_checkpoint, supports_partial_restore
 from hsdjax.train.config_checks import overrides_from_json
 from hsdjax.train.pretrain import policy_input
 from hsdjax.train.single_run import EVAL_SEED
