@@ -184,13 +184,26 @@ class FlatSACTrainer(offpolicy.OffPolicyTrainer):
         bonus = jnp.float32(self.config.forward_bonus) * velocity
         return jnp.where(nxt.info["physics_error"] > 0, 0.0, nan_to_zero(bonus))
 
+    def policy_action(self, ts: FlatSACTrainState, obs: Array, key: Array) -> Array:
+        """The policy's sampled actions (N, action_size) at `obs` (a subclass may act
+        otherwise: the Switching Ensemble, with each environment's member)."""
+        return self.agent.act(ts.agent.actor_params, obs, key)
+
+    def transition_extras(self, ts: FlatSACTrainState) -> dict:
+        """What a subclass stores with each transition besides flat SAC's fields."""
+        return {}
+
+    def after_step(self, ts: FlatSACTrainState, nxt: envs_lib.State, t: Array, key: Array):
+        """The state after the step's bookkeeping (a subclass's own, e.g. member switches)."""
+        return ts
+
     def step(self, ts: FlatSACTrainState, key: Array, t: Array, warm: Array):
         """One control step of all training environments; every step is one transition."""
         n = self.config.num_envs
         key, k_act, k_rand, k_ref = jax.random.split(key, 4)
         obs = hier.high_level_observation(ts.envs.obs)
         random_action = jax.random.uniform(k_rand, (n, self.action_size), minval=-1.0, maxval=1.0)
-        action = jnp.where(warm, random_action, self.agent.act(ts.agent.actor_params, obs, k_act))
+        action = jnp.where(warm, random_action, self.policy_action(ts, obs, k_act))
         nxt = jax.vmap(self.env.step)(ts.envs, action)
         task_reward = nan_to_zero(nxt.reward).astype(jnp.float32)
         bonus = self.shaping(nxt)
@@ -203,11 +216,14 @@ class FlatSACTrainer(offpolicy.OffPolicyTrainer):
             "task_reward": task_reward,
             "t": jnp.full((n,), t, jnp.int32),
             "env": jnp.arange(n, dtype=jnp.int32),
+            **self.transition_extras(ts),
         }
         episode_return, stats = offpolicy.episode_stats(nxt, task_reward, ts.episode_return)
         stats["forward_bonus_per_step"] = jnp.sum(bonus)
         stats["physics_errors"] = jnp.sum(nxt.info["physics_error"])
         ts = ts.replace(envs=self.refresh(nxt, k_ref, t), episode_return=episode_return)
+        # A key of its own for the subclass, derived so that flat SAC's key chain is unchanged.
+        ts = self.after_step(ts, nxt, t, jax.random.fold_in(k_ref, 1))
         return ts, key, transitions, None, stats
 
     def greedy_policy(self, state):

@@ -40,7 +40,7 @@ from hsdjax.train import flat_sac, offpolicy
 from hsdjax.train.config_checks import with_overrides
 from hsdjax.train.hsd3 import DEFAULT_ACTION_INTERVAL, TASK_ACTION_INTERVAL
 from hsdjax.train.offpolicy import PRESET_NAMES
-from hsdjax.train.single_run import EVAL_SEED, nan_to_zero
+from hsdjax.train.single_run import EVAL_SEED
 
 Array = jax.Array
 
@@ -132,37 +132,17 @@ class SwitchingEnsembleTrainer(flat_sac.FlatSACTrainer):
         fields = self.init_fields(key, agent, self.transition_example(), env_states)
         return SwitchingEnsembleTrainState(**fields, member=member)
 
-    def step(self, ts: SwitchingEnsembleTrainState, key: Array, t: Array, warm: Array):
-        """One control step of all training environments, each acting with its member; then
-        the members switch (`switch`)."""
-        n = self.config.num_envs
-        key, k_act, k_rand, k_ref, k_switch = jax.random.split(key, 5)
-        obs = hier.high_level_observation(ts.envs.obs)
-        random_action = jax.random.uniform(k_rand, (n, self.action_size), minval=-1.0, maxval=1.0)
-        policy_action = self.agent.act(ts.agent.actor_params, obs, ts.member, k_act)
-        action = jnp.where(warm, random_action, policy_action)
-        nxt = jax.vmap(self.env.step)(ts.envs, action)
-        task_reward = nan_to_zero(nxt.reward).astype(jnp.float32)
-        bonus = self.shaping(nxt)
-        transitions = {
-            "obs": obs,
-            "action": action,
-            "reward": task_reward + bonus,
-            "next_obs": hier.high_level_observation(nxt.next_obs),
-            "terminal": nxt.terminal.astype(jnp.float32),
-            "task_reward": task_reward,
-            "member": ts.member,
-            "t": jnp.full((n,), t, jnp.int32),
-            "env": jnp.arange(n, dtype=jnp.int32),
-        }
-        episode_return, stats = offpolicy.episode_stats(nxt, task_reward, ts.episode_return)
-        stats["forward_bonus_per_step"] = jnp.sum(bonus)
-        stats["physics_errors"] = jnp.sum(nxt.info["physics_error"])
-        member = switch(ts.member, k_switch, t, nxt.done, self.interval, self.agent.members)
-        ts = ts.replace(
-            envs=self.refresh(nxt, k_ref, t), episode_return=episode_return, member=member
-        )
-        return ts, key, transitions, None, stats
+    def policy_action(self, ts: SwitchingEnsembleTrainState, obs: Array, key: Array) -> Array:
+        """Each environment acts with its member's policy."""
+        return self.agent.act(ts.agent.actor_params, obs, ts.member, key)
+
+    def transition_extras(self, ts: SwitchingEnsembleTrainState) -> dict:
+        return {"member": ts.member}
+
+    def after_step(self, ts, nxt: envs_lib.State, t: Array, key: Array):
+        """The members switch after the step (`switch`)."""
+        member = switch(ts.member, key, t, nxt.done, self.interval, self.agent.members)
+        return ts.replace(member=member)
 
     def chunk(self, ts: SwitchingEnsembleTrainState, length: int | None = None):
         """`offpolicy.chunk` drawing `members * batch_size` transitions per update (each
