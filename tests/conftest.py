@@ -56,7 +56,8 @@ if not os.environ.get("HSDJAX_TEST_FULL_OPT") and not os.environ.get(_PROBED):
 HEAVY_FIRST = (
     "test_downstream", "test_train_hsd3", "test_train_pretrain", "test_pretrain_env",
     "test_skill_learns",
-    "test_data_parallel", "test_train_flat_sac", "test_hsd3", "test_robots", "test_tasks",
+    "test_data_parallel", "test_train_flat_sac", "test_switching_ensemble", "test_hsd3",
+    "test_robots", "test_tasks",
 )  # fmt: skip
 
 
