@@ -76,6 +76,14 @@ METHODS = ("hsd3", "sd", "hsd_bandit")
 BANDIT_WINDOW = 500
 
 
+def action_interval(task: str, override: int | None = None) -> int:
+    """c, the control steps per high-level action on `task`: `override`, else the task's
+    (PoleBalance 1) or the default 5."""
+    if override is not None:
+        return override
+    return TASK_ACTION_INTERVAL.get(task, DEFAULT_ACTION_INTERVAL)
+
+
 @dataclasses.dataclass(frozen=True)
 class HSD3TrainConfig(offpolicy.OffPolicyConfig):
     """Everything that defines a high-level training run; `preset` gives the named ones."""
@@ -112,9 +120,7 @@ class HSD3TrainConfig(offpolicy.OffPolicyConfig):
     @property
     def interval(self) -> int:
         """c: control steps per high-level action."""
-        if self.action_interval is not None:
-            return self.action_interval
-        return TASK_ACTION_INTERVAL.get(self.task, DEFAULT_ACTION_INTERVAL)
+        return action_interval(self.task, self.action_interval)
 
     @property
     def transitions_per_step(self) -> int:

@@ -38,7 +38,7 @@ from hsdjax.agents import sac as sac_lib
 from hsdjax.agents import switching_ensemble as se_lib
 from hsdjax.train import flat_sac, offpolicy
 from hsdjax.train.config_checks import with_overrides
-from hsdjax.train.hsd3 import DEFAULT_ACTION_INTERVAL, TASK_ACTION_INTERVAL
+from hsdjax.train.hsd3 import action_interval
 from hsdjax.train.offpolicy import PRESET_NAMES
 from hsdjax.train.single_run import EVAL_SEED
 
@@ -59,9 +59,7 @@ class SwitchingEnsembleConfig(flat_sac.FlatSACConfig):
     @property
     def interval(self) -> int:
         """Control steps between member switches."""
-        if self.action_interval is not None:
-            return self.action_interval
-        return TASK_ACTION_INTERVAL.get(self.task, DEFAULT_ACTION_INTERVAL)
+        return action_interval(self.task, self.action_interval)
 
     def validate(self) -> None:
         m, c, e = self.members, self.interval, self.eval_member
